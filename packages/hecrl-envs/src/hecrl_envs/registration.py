@@ -14,11 +14,15 @@ def _specs() -> dict[str, dict]:
     specs = {}
     for n, steps in PPP_MAX_STEPS.items():
         specs[f"HECRL/PPP-Cube-{n}-v0"] = dict(
-            entry_point=CUBE_ENTRY_POINT, max_episode_steps=steps, kwargs={"num_cubes": n, "goal_layout": "pick_place"}
+            entry_point=CUBE_ENTRY_POINT,
+            max_episode_steps=steps,
+            kwargs={"num_cubes": n, "goal_layout": "pick_place"},
         )
     for suffix, n, goal_layout, steps in STACK_VARIANTS:
         specs[f"HECRL/Stack-Cube-{suffix}-v0"] = dict(
-            entry_point=CUBE_ENTRY_POINT, max_episode_steps=steps, kwargs={"num_cubes": n, "goal_layout": goal_layout}
+            entry_point=CUBE_ENTRY_POINT,
+            max_episode_steps=steps,
+            kwargs={"num_cubes": n, "goal_layout": goal_layout},
         )
     return specs
 

@@ -75,7 +75,9 @@ class CubeCollector:
     # ----- protocol -----
     def reset(self) -> None:
         """Start a new episode: new noise level and a fresh first sub-task (no state carries over)."""
-        self.noise_std = self.rng.uniform(0, self.settings.action_noise) * np.asarray(self.settings.noise_scale)
+        self.noise_std = self.rng.uniform(0, self.settings.action_noise) * np.asarray(
+            self.settings.noise_scale
+        )
         self._reset_episode_state()
         self._start(self._choose_target(first=True))
 
@@ -123,7 +125,9 @@ class CubeCollector:
         tops = []
         for i, p in enumerate(positions):
             covered = any(
-                q[2] > p[2] and np.linalg.norm(q[:2] - p[:2]) < 0.02 for j, q in enumerate(positions) if j != i
+                q[2] > p[2] and np.linalg.norm(q[:2] - p[:2]) < 0.02
+                for j, q in enumerate(positions)
+                if j != i
             )
             if not covered:
                 tops.append(i)
@@ -220,11 +224,15 @@ class StackCollector(CubeCollector):
         if len(tops) >= 2 and self.rng.uniform() < self._p_stack(first):
             n = self.env.num_cubes
             base = self._free_table_spot(positions)
-            levels = np.array([[base[0], base[1], layout.TABLE_Z + 2 * layout.CUBE_HALF_SIZE * k] for k in range(n)])
+            levels = np.array(
+                [[base[0], base[1], layout.TABLE_Z + 2 * layout.CUBE_HALF_SIZE * k] for k in range(n)]
+            )
             self.tower = _Tower(list(self.rng.permutation(n)), levels, self.rng.uniform(0, 2 * np.pi, n))
             return self._tower_target()
         cube = int(self.rng.choice(tops))
-        return SubTarget(cube, self._free_table_spot(positions), float(self.rng.uniform(0, 2 * np.pi)), "pick_place")
+        return SubTarget(
+            cube, self._free_table_spot(positions), float(self.rng.uniform(0, 2 * np.pi)), "pick_place"
+        )
 
 
 def make_collector(env, rng: np.random.Generator | int | None = None, **settings) -> CubeCollector:

@@ -118,17 +118,31 @@ class CubeEnv(UR5eEnv):
     def _add_objects(self, spec: mujoco.MjSpec) -> None:
         h = layout.CUBE_HALF_SIZE
         for i in range(self.num_cubes):
-            body = spec.worldbody.add_body(name=f"object_{i}", pos=[0.3, -0.05 * (self.num_cubes - 1) + 0.1 * i, h])
+            body = spec.worldbody.add_body(
+                name=f"object_{i}", pos=[0.3, -0.05 * (self.num_cubes - 1) + 0.1 * i, h]
+            )
             body.add_freejoint(name=f"object_joint_{i}")
             body.add_geom(
-                name=f"object_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[h, h, h], density=layout.CUBE_DENSITY,
-                solref=[0.004, 1.0], contype=3, conaffinity=1, group=1, rgba=layout.PALETTE[i][1],
+                name=f"object_{i}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[h, h, h],
+                density=layout.CUBE_DENSITY,
+                solref=[0.004, 1.0],
+                contype=3,
+                conaffinity=1,
+                group=1,
+                rgba=layout.PALETTE[i][1],
             )
             # Goal marker: a mocap ghost cube that never collides; drawn only with show_goal_markers.
             target = spec.worldbody.add_body(name=f"object_target_{i}", pos=[0.45, 0.0, h], mocap=True)
             target.add_geom(
-                name=f"target_object_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[h, h, h],
-                contype=0, conaffinity=0, group=1 if self.show_goal_markers else 5, rgba=[0.5, 0.5, 0.5, 0.2],
+                name=f"target_object_{i}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[h, h, h],
+                contype=0,
+                conaffinity=0,
+                group=1 if self.show_goal_markers else 5,
+                rgba=[0.5, 0.5, 0.5, 0.2],
             )
 
     # ----- state access -----
@@ -210,7 +224,9 @@ class CubeEnv(UR5eEnv):
         if options:
             unknown = set(options) - {"goal_positions"}
             if unknown:
-                raise ValueError(f"unknown reset options {sorted(unknown)}; the only option is 'goal_positions'")
+                raise ValueError(
+                    f"unknown reset options {sorted(unknown)}; the only option is 'goal_positions'"
+                )
         rng = self.np_random
         n = self.num_cubes
         m, d = self.model, self.data

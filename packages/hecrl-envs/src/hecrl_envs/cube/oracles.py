@@ -128,10 +128,14 @@ class PushOracle:
         self.pushing = False
         self.face = PUSH_FACES[("right", "left", "front", "back")[self.rng.integers(4)]]
 
-    def act(self, s: ArmState, target_pos: np.ndarray | None = None, target_yaw: float | None = None) -> np.ndarray:
+    def act(
+        self, s: ArmState, target_pos: np.ndarray | None = None, target_yaw: float | None = None
+    ) -> np.ndarray:
         eff = s.effector_pos
         psi = nearest_symmetric_yaw(s.effector_yaw, s.cube_yaw, 4)
-        side = s.cube_pos + PUSH_SIDE_DISTANCE * np.array([self.face[0] * np.cos(psi), self.face[1] * np.sin(psi), 0])
+        side = s.cube_pos + PUSH_SIDE_DISTANCE * np.array(
+            [self.face[0] * np.cos(psi), self.face[1] * np.sin(psi), 0]
+        )
         yaw_diff = psi - s.effector_yaw
         if not self.pushing and np.linalg.norm(side[:2] - eff[:2]) > 0.04:  # 1: above the side point
             action = _action(side + ABOVE_OFFSET - eff, yaw_diff, -1.0)

@@ -91,7 +91,9 @@ def build_arena(cameras: tuple[CameraSpec, ...] = (), decimate_meshes: bool = Fa
 def _use_decimated_meshes(spec: mujoco.MjSpec, xml_dir: Path) -> None:
     for mesh in spec.meshes:
         if not np.allclose(mesh.scale, mesh.scale[0]):
-            raise ValueError(f"mesh {mesh.name} has a non-uniform scale {mesh.scale}; decimation assumes uniform")
+            raise ValueError(
+                f"mesh {mesh.name} has a non-uniform scale {mesh.scale}; decimation assumes uniform"
+            )
         vertices, faces = decimated_mesh(xml_dir / spec.meshdir / mesh.file, scale=float(mesh.scale[0]))
         mesh.file = ""
         mesh.uservert = vertices.ravel()

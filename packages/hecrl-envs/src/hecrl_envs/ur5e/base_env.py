@@ -126,8 +126,12 @@ class UR5eEnv(gym.Env):
     def _find_ids(self) -> None:
         m = self.model
         self._arm_qpos = np.arange(6)  # the arm is assembled first: its joints are qpos 0-5
-        self._arm_actuators = np.array([m.actuator(f"ur5e/{n}").id for n in (
-            "shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")])
+        self._arm_actuators = np.array(
+            [
+                m.actuator(f"ur5e/{n}").id
+                for n in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+            ]
+        )
         self._gripper_actuator = m.actuator("ur5e/robotiq/fingers_actuator").id
         self._gripper_qpos = m.jnt_qposadr[m.joint("ur5e/robotiq/right_driver_joint").id]
         self._gripper_dof = m.jnt_dofadr[m.joint("ur5e/robotiq/right_driver_joint").id]
@@ -217,7 +221,9 @@ class UR5eEnv(gym.Env):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action {a} contains NaN or inf; every component must be finite, in [-1, 1]")
         if np.any(np.abs(a) > 1.0 + 1e-6):
-            raise ValueError(f"action {a} is outside [-1, 1]; clip it (np.clip(action, -1, 1)) before stepping")
+            raise ValueError(
+                f"action {a} is outside [-1, 1]; clip it (np.clip(action, -1, 1)) before stepping"
+            )
         return a
 
     # ----- rendering -----

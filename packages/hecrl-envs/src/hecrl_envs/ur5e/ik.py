@@ -49,7 +49,10 @@ class DampedLeastSquaresIK:
             mujoco.mju_negQuat(self._site_quat, self._site_quat)
             mujoco.mju_mulQuat(self._err_quat, quat, self._site_quat)
             mujoco.mju_quat2Vel(self._err[3:], self._err_quat, 1.0)
-            if np.linalg.norm(self._err[:3]) <= self.pos_tol and np.linalg.norm(self._err[3:]) <= self.rot_tol:
+            if (
+                np.linalg.norm(self._err[:3]) <= self.pos_tol
+                and np.linalg.norm(self._err[3:]) <= self.rot_tol
+            ):
                 break
             mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self.site_id)
             jac = self._jac

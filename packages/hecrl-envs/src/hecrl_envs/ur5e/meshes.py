@@ -77,7 +77,7 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def weld_vertices(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices that fall in the same grid cell of size ``cell`` (mean position); drop degenerate faces."""
+    """Merge vertices in the same grid cell of size ``cell`` (at their mean); drop degenerate faces."""
     _, inverse = np.unique(np.round(vertices / cell).astype(np.int64), axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
     counts = np.bincount(inverse)
@@ -106,7 +106,9 @@ def decimated_mesh(path: Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndarr
     vertices, faces = weld_vertices(*read_mesh(path), cell=WELD_METRES / scale)
     target = max(MIN_FACES, int(round(KEEP_FRACTION * len(faces))))
     if target < len(faces):
-        vertices, faces = fast_simplification.simplify(vertices, faces, target_reduction=1 - target / len(faces))
+        vertices, faces = fast_simplification.simplify(
+            vertices, faces, target_reduction=1 - target / len(faces)
+        )
     vertices, faces = np.asarray(vertices, np.float32), np.asarray(faces, np.int32)
 
     cached.parent.mkdir(parents=True, exist_ok=True)
