@@ -1,5 +1,6 @@
 """The HECRL IDs register on import, and the module-qualified form works in a fresh interpreter."""
 
+import os
 import subprocess
 import sys
 
@@ -52,3 +53,21 @@ def test_module_qualified_id_in_a_fresh_interpreter():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "(4, 13) 1000"
+
+
+def test_headless_import_order_is_explained():
+    code = (
+        "import os, warnings\n"
+        "os.environ.pop('MUJOCO_GL', None); os.environ.pop('DISPLAY', None)\n"
+        "import mujoco\n"
+        "with warnings.catch_warnings(record=True) as caught:\n"
+        "    warnings.simplefilter('always')\n"
+        "    import hecrl_envs\n"
+        "print(any('MUJOCO_GL=egl' in str(w.message) for w in caught))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "True"

@@ -10,9 +10,18 @@ no ``MUJOCO_GL`` set, we default it to ``egl`` (set ``MUJOCO_GL`` yourself to ch
 """
 
 import os
+import sys
+import warnings
 
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-    os.environ["MUJOCO_GL"] = "egl"
+    if "mujoco" in sys.modules:
+        warnings.warn(
+            "mujoco was imported before hecrl_envs with MUJOCO_GL unset on a machine without a display: "
+            "pixel observations will fail. Set MUJOCO_GL=egl in the environment, or import hecrl_envs first.",
+            stacklevel=2,
+        )
+    else:
+        os.environ["MUJOCO_GL"] = "egl"
 
 from hecrl_envs.registration import ENV_IDS, register_envs  # noqa: E402
 

@@ -169,7 +169,7 @@ class CubeEnv(UR5eEnv):
         state = np.zeros((1 + n, self.feature_dim), dtype=np.float32)
         state[0, :AGENT_FEATURES] = self._agent_features()
         yaws = self.cube_yaws
-        state[1:, :3] = (self.cube_positions - POS_OFFSET) * POS_SCALE
+        state[1:, :3] = (self.data.qpos[self._cube_pos_index].reshape(-1, 3) - POS_OFFSET) * POS_SCALE
         state[1:, 3] = np.cos(yaws)
         state[1:, 4] = np.sin(yaws)
         state[:, AGENT_FEATURES:] = self._identity_onehot
@@ -197,7 +197,10 @@ class CubeEnv(UR5eEnv):
         return np.linalg.norm(diff, axis=-1) <= layout.SUCCESS_THRESHOLD
 
     def compute_reward(self, achieved_goal, desired_goal, info=None):
-        """Vectorised reward: sparse 0 if every cube is placed else -1; step -(fraction not placed)."""
+        """Vectorised reward: sparse 0 if every cube is placed else -1; step -(fraction not placed).
+
+        The same numbers ``step`` returns (``_reward`` is its scalar fast path).
+        """
         placed = self.cube_success(achieved_goal, desired_goal)
         if self.reward_type == "sparse":
             return np.where(placed.all(axis=-1), 0.0, -1.0)
@@ -209,14 +212,18 @@ class CubeEnv(UR5eEnv):
     def compute_truncated(self, achieved_goal, desired_goal, info=None):
         return False  # the TimeLimit wrapper truncates
 
-    def _info(self, achieved: np.ndarray, moved: bool) -> dict:
-        placed = self.cube_success(achieved, self.goal_positions.ravel())
+    def _info(self, placed: np.ndarray, moved: bool) -> dict:
         return {
             "is_success": bool(placed.all()),
             "success_fraction": float(placed.mean()),
             "cubes_placed": placed,
             "was_agent_object_interaction": moved,
         }
+
+    def _reward(self, placed: np.ndarray) -> float:
+        if self.reward_type == "sparse":
+            return 0.0 if placed.all() else -1.0
+        return -(1.0 - float(placed.mean()))
 
     # ----- episode -----
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -262,7 +269,6 @@ class CubeEnv(UR5eEnv):
         self._set_cube_poses(goal, rng.uniform(0, 2 * np.pi, n))
         d.mocap_pos[self._marker_mocaps] = goal
         mujoco.mj_forward(m, d)
-        self._hold_current_pose()
         for _ in range(2):
             self._simulate(rng.uniform(-1.0, 1.0, 5))
         self._goal_obs = self._observe_modality()
@@ -277,10 +283,9 @@ class CubeEnv(UR5eEnv):
         )
         d.mocap_pos[self._marker_mocaps] = goal
         mujoco.mj_forward(m, d)
-        self._hold_current_pose()
         self._prev_cube_pos = self.cube_positions
         obs = self._obs()
-        info = self._info(obs["achieved_goal"], moved=False)
+        info = self._info(self._cubes_placed(obs["achieved_goal"]), moved=False)
         info["colors"] = [layout.PALETTE[k][0] for k in palette]
         return obs, info
 
@@ -288,14 +293,17 @@ class CubeEnv(UR5eEnv):
         if self._goal_obs is None:
             raise RuntimeError("call reset() before step()")
         self._simulate(self.check_action(action))
-        cube_pos = self.cube_positions
-        moved = bool(np.any(np.abs(cube_pos - self._prev_cube_pos) >= 1e-4))
-        self._prev_cube_pos = cube_pos
         obs = self._obs()
-        info = self._info(obs["achieved_goal"], moved)
-        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"]))
-        terminated = self.compute_terminated(obs["achieved_goal"], obs["desired_goal"])
-        return obs, reward, terminated, False, info
+        cube_pos = obs["achieved_goal"].reshape(-1, 3)
+        moved = bool(np.any(np.abs(cube_pos - self._prev_cube_pos) >= 1e-4))
+        self._prev_cube_pos = cube_pos.copy()
+        placed = self._cubes_placed(obs["achieved_goal"])
+        terminated = bool(self.terminate_at_goal and placed.all())
+        return obs, self._reward(placed), terminated, False, self._info(placed, moved)
+
+    def _cubes_placed(self, achieved: np.ndarray) -> np.ndarray:
+        diff = (achieved - self.goal_positions.ravel()).reshape(-1, 3)
+        return np.einsum("ij,ij->i", diff, diff) <= layout.SUCCESS_THRESHOLD**2
 
     # ----- scripted data collection -----
     def scripted_policy(self, rng: np.random.Generator | int | None = None, **settings):

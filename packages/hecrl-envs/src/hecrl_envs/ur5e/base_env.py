@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import math
 from collections.abc import Callable, Hashable
 
 import gymnasium as gym
@@ -43,12 +44,13 @@ def rot_z(yaw: float) -> np.ndarray:
 
 def yaw_of_matrix(rotation: np.ndarray) -> float:
     """ZYX-Euler yaw of a 3x3 rotation matrix, in (-pi, pi]."""
-    return float(np.arctan2(rotation[1, 0], rotation[0, 0]))
+    return math.atan2(rotation[1, 0], rotation[0, 0])
 
 
 def yaw_of_quat(quat: np.ndarray) -> np.ndarray:
     """ZYX-Euler yaw of wxyz quaternions (..., 4): atan2(2(wz + xy), 1 - 2(y^2 + z^2))."""
-    w, x, y, z = np.moveaxis(np.asarray(quat), -1, 0)
+    q = np.asarray(quat)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
@@ -156,12 +158,13 @@ class UR5eEnv(gym.Env):
 
     @property
     def effector_yaw(self) -> float:
-        return yaw_of_matrix(self.data.site_xmat[self._pinch_site].reshape(3, 3))
+        xmat = self.data.site_xmat[self._pinch_site]  # row-major 3x3: R[0, 0] = xmat[0], R[1, 0] = xmat[3]
+        return math.atan2(xmat[3], xmat[0])
 
     @property
     def gripper_opening(self) -> float:
         """0 = open, 1 = closed."""
-        return float(np.clip(self.data.qpos[self._gripper_qpos] / 0.8, 0.0, 1.0))
+        return min(max(float(self.data.qpos[self._gripper_qpos]) / 0.8, 0.0), 1.0)
 
     @property
     def gripper_contact(self) -> float:
@@ -170,7 +173,7 @@ class UR5eEnv(gym.Env):
 
     def _solve_arm(self, pos: np.ndarray, yaw: float, qpos_init: np.ndarray) -> np.ndarray:
         """Arm joint positions that put the pinch point at ``pos`` with the gripper down at ``yaw``."""
-        rotation = rot_z(yaw) @ R_DOWN
+        rotation = rot_z(yaw) @ R_DOWN  # gripper pointing down, turned by yaw
         attach_pos = pos + rotation @ self._pa_translation
         attach_quat = np.empty(4)
         mujoco.mju_mat2Quat(attach_quat, (rotation @ self._pa_rotation).ravel())
@@ -179,8 +182,9 @@ class UR5eEnv(gym.Env):
     def _set_control(self, action: np.ndarray) -> None:
         delta = action * ACTION_SCALE
         target_pos = np.clip(self.effector_pos + delta[:3], WORKSPACE_BOUNDS[0], WORKSPACE_BOUNDS[1])
-        target_yaw = float(np.angle(np.exp(1j * (self.effector_yaw + delta[3]))))  # wrap to (-pi, pi]
-        target_opening = np.clip(self.gripper_opening + delta[4], 0.0, 1.0)
+        yaw = self.effector_yaw + delta[3]
+        target_yaw = math.atan2(math.sin(yaw), math.cos(yaw))  # wrapped to (-pi, pi]
+        target_opening = min(max(self.gripper_opening + delta[4], 0.0), 1.0)
         arm_qpos = self.data.qpos[self._arm_qpos]
         self.data.ctrl[self._arm_actuators] = self._solve_arm(target_pos, target_yaw, arm_qpos)
         self.data.ctrl[self._gripper_actuator] = 255.0 * target_opening
@@ -199,11 +203,6 @@ class UR5eEnv(gym.Env):
         self.data.qpos[self._arm_qpos] = self._solve_arm(pos, yaw, HOME_QPOS)
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
-
-    def _hold_current_pose(self) -> None:
-        """Make the actuator targets match the current pose (no jump on the first step)."""
-        self.data.ctrl[self._arm_actuators] = self.data.qpos[self._arm_qpos]
-        self.data.ctrl[self._gripper_actuator] = 255.0 * self.gripper_opening
 
     def _agent_features(self) -> np.ndarray:
         """[x', y', z', cos(yaw), sin(yaw), 3 * opening] of the pinch point."""

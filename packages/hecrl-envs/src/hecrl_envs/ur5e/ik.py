@@ -36,27 +36,31 @@ class DampedLeastSquaresIK:
         self._err = np.zeros(6)
         self._site_quat = np.zeros(4)
         self._err_quat = np.zeros(4)
+        self._hessian = np.zeros((6, 6))
+        self._weights = np.zeros(6)
 
     def solve(self, pos: np.ndarray, quat: np.ndarray, qpos_init: np.ndarray) -> np.ndarray:
         """Joint positions (nq,) reaching ``pos`` (3,) and ``quat`` (wxyz) from ``qpos_init``."""
-        m, d = self.model, self.data
+        m, d, err, jac = self.model, self.data, self._err, self._jac
+        pos_tol2, rot_tol2 = self.pos_tol**2, self.rot_tol**2
         d.qpos[:] = qpos_init
         for _ in range(self.max_iters):
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)  # needed by mj_jacSite
-            self._err[:3] = pos - d.site_xpos[self.site_id]
+            np.subtract(pos, d.site_xpos[self.site_id], out=err[:3])
             mujoco.mju_mat2Quat(self._site_quat, d.site_xmat[self.site_id])
             mujoco.mju_negQuat(self._site_quat, self._site_quat)
             mujoco.mju_mulQuat(self._err_quat, quat, self._site_quat)
-            mujoco.mju_quat2Vel(self._err[3:], self._err_quat, 1.0)
-            if (
-                np.linalg.norm(self._err[:3]) <= self.pos_tol
-                and np.linalg.norm(self._err[3:]) <= self.rot_tol
-            ):
+            mujoco.mju_quat2Vel(err[3:], self._err_quat, 1.0)
+            if err[:3] @ err[:3] <= pos_tol2 and err[3:] @ err[3:] <= rot_tol2:
                 break
-            mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self.site_id)
-            jac = self._jac
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + self._damping, self._err)
+            mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self.site_id)
+            # dq = J^T (J J^T + damping)^-1 e, with MuJoCo's Cholesky solver (cheaper than numpy's for 6x6).
+            np.matmul(jac, jac.T, out=self._hessian)
+            self._hessian += self._damping
+            mujoco.mju_cholFactor(self._hessian, 0.0)
+            mujoco.mju_cholSolve(self._weights, self._hessian, err)
+            dq = jac.T @ self._weights
             largest = np.abs(dq).max()
             if largest > self.max_step_rad:
                 dq *= self.max_step_rad / largest

@@ -13,6 +13,8 @@ One ``mujoco.Renderer`` per environment, created on first use and reused.
 
 from __future__ import annotations
 
+import os
+
 import mujoco
 import numpy as np
 
@@ -49,7 +51,15 @@ class MultiViewRenderer:
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
         if self.quality == "fast":
             model.vis.quality.offsamples = 0
-        renderer = mujoco.Renderer(model, height=self.height, width=self.width)
+        try:
+            renderer = mujoco.Renderer(model, height=self.height, width=self.width)
+        except Exception as error:
+            raise RuntimeError(
+                f"could not create MuJoCo's offscreen renderer (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): "
+                f"{error}. On a machine without a display, set MUJOCO_GL=egl before Python first imports "
+                "mujoco (importing hecrl_envs first does it for you) and install the EGL libraries "
+                "(Debian/Ubuntu: apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri)."
+            ) from error
         if self.quality == "fast":
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False

@@ -1,0 +1,30 @@
+"""Regenerate the pictures in docs/images: ``uv run python docs/make_images.py``.
+
+For each family, one reset (seed 0) with pixel observations: top row the two views of the start,
+bottom row the two views of the goal, upscaled 2x (nearest) so the 128 px images are easy to see.
+"""
+
+from pathlib import Path
+
+import gymnasium as gym
+import imageio.v3 as iio
+import numpy as np
+
+import hecrl_envs  # noqa: F401
+
+OUT = Path(__file__).parent / "images"
+
+
+def start_and_goal(env_id: str, seed: int = 0, quality: str = "fast") -> np.ndarray:
+    env = gym.make(env_id, obs_type="pixels", render_quality=quality)
+    obs, _ = env.reset(seed=seed)
+    rows = [np.concatenate(list(obs[key]), axis=1) for key in ("observation", "goal")]
+    return np.concatenate(rows, axis=0).repeat(2, axis=0).repeat(2, axis=1)
+
+
+if __name__ == "__main__":
+    OUT.mkdir(exist_ok=True)
+    for env_id, name in [("HECRL/PPP-Cube-3-v0", "ppp-cube-3"), ("HECRL/Stack-Cube-3-v0", "stack-cube-3")]:
+        iio.imwrite(OUT / f"{name}.png", start_and_goal(env_id))
+    iio.imwrite(OUT / "ppp-cube-3-full-quality.png", start_and_goal("HECRL/PPP-Cube-3-v0", quality="full"))
+    print(f"wrote {sorted(p.name for p in OUT.glob('*.png'))}")
