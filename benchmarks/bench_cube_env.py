@@ -41,6 +41,7 @@ import datetime  # noqa: E402
 import importlib.metadata  # noqa: E402
 import platform  # noqa: E402
 import shlex  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
@@ -202,14 +203,18 @@ def status(ok: bool) -> str:
 
 
 def machine_info() -> dict[str, str]:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpuinfo = Path("/proc/cpuinfo")
+    names = (
+        [
+            line.split(":", 1)[1].strip()
+            for line in cpuinfo.read_text().splitlines()
+            if line.startswith("model name")
+        ]
+        if cpuinfo.exists()
+        else []
+    )
+    cpu = names[0] if names else platform.processor() or "unknown"
+    git = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True)
     python = Path(sys.executable)
     if python.is_relative_to(Path.cwd()):
         python = python.relative_to(Path.cwd())
@@ -224,6 +229,7 @@ def machine_info() -> dict[str, str]:
         "numpy": np.__version__,
         "ogbench": importlib.metadata.version("ogbench"),
         "MUJOCO_GL": os.environ.get("MUJOCO_GL", ""),
+        "code": f"git {git.stdout.strip() or 'unknown'}",
         "command": f"`{command}` (in `{Path.cwd()}`)",
     }
 

@@ -97,7 +97,7 @@ class CubeEnv(UR5eEnv):
         self.feature_dim = AGENT_FEATURES + self.num_identities
         self.colors = np.arange(n)  # palette index per cube, redrawn at reset
         self.goal_positions = np.zeros((n, 3))
-        self._identity_onehot = np.zeros((1 + n, self.num_identities), dtype=np.float32)
+        self._state_template = np.zeros((1 + n, self.feature_dim), dtype=np.float32)
         self._goal_obs: np.ndarray | None = None
         self._prev_cube_pos = np.zeros((n, 3))
 
@@ -165,14 +165,12 @@ class CubeEnv(UR5eEnv):
 
     # ----- observations -----
     def _state(self) -> np.ndarray:
-        n = self.num_cubes
-        state = np.zeros((1 + n, self.feature_dim), dtype=np.float32)
-        state[0, :AGENT_FEATURES] = self._agent_features()
+        state = self._state_template.copy()  # zeros, with the identity one-hots of this episode
+        self._write_agent_features(state[0])
         yaws = self.cube_yaws
         state[1:, :3] = (self.data.qpos[self._cube_pos_index].reshape(-1, 3) - POS_OFFSET) * POS_SCALE
         state[1:, 3] = np.cos(yaws)
         state[1:, 4] = np.sin(yaws)
-        state[:, AGENT_FEATURES:] = self._identity_onehot
         return state
 
     def _observe_modality(self) -> np.ndarray:
@@ -215,7 +213,7 @@ class CubeEnv(UR5eEnv):
     def _info(self, placed: np.ndarray, moved: bool) -> dict:
         return {
             "is_success": bool(placed.all()),
-            "success_fraction": float(placed.mean()),
+            "success_fraction": int(placed.sum()) / len(placed),
             "cubes_placed": placed,
             "was_agent_object_interaction": moved,
         }
@@ -223,7 +221,7 @@ class CubeEnv(UR5eEnv):
     def _reward(self, placed: np.ndarray) -> float:
         if self.reward_type == "sparse":
             return 0.0 if placed.all() else -1.0
-        return -(1.0 - float(placed.mean()))
+        return int(placed.sum()) / len(placed) - 1.0
 
     # ----- episode -----
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -244,13 +242,14 @@ class CubeEnv(UR5eEnv):
             rgba = layout.PALETTE[palette[i]][1]
             m.geom_rgba[self._cube_geoms[i]] = rgba
             m.geom_rgba[self._marker_geoms[i], :3] = rgba[:3]
-        self._identity_onehot[:] = 0.0
-        self._identity_onehot[0, 0] = 1.0
+        onehot = self._state_template[:, AGENT_FEATURES:]
+        onehot[:] = 0.0
+        onehot[0, 0] = 1.0
         if self.identity == "color":
-            self._identity_onehot[1 + np.arange(n), 1 + palette] = 1.0
+            onehot[1 + np.arange(n), 1 + palette] = 1.0
         else:
             slots = 1 + rng.permutation(self.num_identities - 1)[:n]
-            self._identity_onehot[1 + np.arange(n), slots] = 1.0
+            onehot[1 + np.arange(n), slots] = 1.0
 
         mujoco.mj_resetData(m, d)
         d.qpos[self._arm_qpos] = HOME_QPOS

@@ -204,11 +204,13 @@ class UR5eEnv(gym.Env):
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
 
-    def _agent_features(self) -> np.ndarray:
-        """[x', y', z', cos(yaw), sin(yaw), 3 * opening] of the pinch point."""
-        pos = (self.data.site_xpos[self._pinch_site] - POS_OFFSET) * POS_SCALE
+    def _write_agent_features(self, row: np.ndarray) -> None:
+        """Write [x', y', z', cos(yaw), sin(yaw), 3 * opening] of the pinch point into ``row[:6]``."""
+        row[:3] = (self.data.site_xpos[self._pinch_site] - POS_OFFSET) * POS_SCALE
         yaw = self.effector_yaw
-        return np.array([pos[0], pos[1], pos[2], np.cos(yaw), np.sin(yaw), 3.0 * self.gripper_opening])
+        row[3] = math.cos(yaw)
+        row[4] = math.sin(yaw)
+        row[5] = 3.0 * self.gripper_opening
 
     def check_action(self, action) -> np.ndarray:
         """The action as a float64 (5,) array; a clear error for a wrong shape, NaN or out-of-range value."""
@@ -217,13 +219,11 @@ class UR5eEnv(gym.Env):
             raise ValueError(
                 f"action has shape {a.shape}; expected (5,): (dx, dy, dz, dyaw, dgripper), each in [-1, 1]"
             )
+        if np.abs(a).max() <= 1.0 + 1e-6:  # the common case in one test (False for NaN too)
+            return a
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action {a} contains NaN or inf; every component must be finite, in [-1, 1]")
-        if np.any(np.abs(a) > 1.0 + 1e-6):
-            raise ValueError(
-                f"action {a} is outside [-1, 1]; clip it (np.clip(action, -1, 1)) before stepping"
-            )
-        return a
+        raise ValueError(f"action {a} is outside [-1, 1]; clip it (np.clip(action, -1, 1)) before stepping")
 
     # ----- rendering -----
     def render_views(self, views: list[int] | None = None) -> np.ndarray:

@@ -46,7 +46,6 @@ class DampedLeastSquaresIK:
         d.qpos[:] = qpos_init
         for _ in range(self.max_iters):
             mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)  # needed by mj_jacSite
             np.subtract(pos, d.site_xpos[self.site_id], out=err[:3])
             mujoco.mju_mat2Quat(self._site_quat, d.site_xmat[self.site_id])
             mujoco.mju_negQuat(self._site_quat, self._site_quat)
@@ -54,6 +53,7 @@ class DampedLeastSquaresIK:
             mujoco.mju_quat2Vel(err[3:], self._err_quat, 1.0)
             if err[:3] @ err[:3] <= pos_tol2 and err[3:] @ err[3:] <= rot_tol2:
                 break
+            mujoco.mj_comPos(m, d)  # needed by mj_jacSite
             mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self.site_id)
             # dq = J^T (J J^T + damping)^-1 e, with MuJoCo's Cholesky solver (cheaper than numpy's for 6x6).
             np.matmul(jac, jac.T, out=self._hessian)
