@@ -60,6 +60,16 @@ def test_random_slot_identity():
     assert len(slots) > 1  # and redrawn across episodes
 
 
+def test_identity_options_do_not_change_the_physical_episode():
+    obs_color, _ = CubeEnv(num_cubes=3).reset(seed=5)
+    obs_slot, _ = CubeEnv(num_cubes=3, identity="random_slot").reset(seed=5)
+    obs_fixed, _ = CubeEnv(num_cubes=3, random_colors=False).reset(seed=5)
+    for other in (obs_slot, obs_fixed):
+        np.testing.assert_array_equal(obs_color["desired_goal"], other["desired_goal"])
+        np.testing.assert_array_equal(obs_color["achieved_goal"], other["achieved_goal"])
+        np.testing.assert_array_equal(obs_color["observation"][:, :6], other["observation"][:, :6])
+
+
 def test_actions_move_the_effector():
     env = CubeEnv(num_cubes=1)
     env.reset(seed=0)
@@ -153,6 +163,10 @@ def test_terminate_at_goal_option():
     obs, _ = env.reset(seed=0)
     teleport(env, obs["desired_goal"].reshape(1, 3))
     assert env.step(np.zeros(5))[2] is True
+    placed = np.concatenate([obs["desired_goal"], obs["desired_goal"] + 0.1]).reshape(2, 3)
+    np.testing.assert_array_equal(
+        env.compute_terminated(placed, np.repeat(obs["desired_goal"][None], 2, 0)), [True, False]
+    )
 
 
 @pytest.mark.parametrize(
@@ -196,3 +210,9 @@ def test_step_before_reset_and_bad_reset_options():
         env.reset(seed=0, options={"task_id": 3})
     with pytest.raises(ValueError, match=r"goal_positions has shape \(2, 3\); expected \(1, 3\)"):
         env.reset(seed=0, options={"goal_positions": np.zeros((2, 3))})
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.reset(seed=0, options={"goal_positions": [[0.4, np.nan, 0.02]]})
+    goal = np.array([[0.4, 0.1, 0.02]])
+    obs, _ = env.reset(seed=0, options={"goal_positions": goal})
+    goal[0, 0] = 9.0  # the env keeps its own copy
+    np.testing.assert_array_equal(env.goal_positions, [[0.4, 0.1, 0.02]])

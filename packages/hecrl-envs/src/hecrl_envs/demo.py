@@ -29,8 +29,9 @@ def tile(views: np.ndarray) -> np.ndarray:
 
 def run(env_id: str, seed: int, steps: int, out: Path) -> dict:
     env = gym.make(env_id, obs_type="pixels")
-    policy = env.unwrapped.scripted_policy(seed)
-    obs, info = env.reset(seed=seed)
+    env_seed, policy_seed = np.random.SeedSequence(seed).generate_state(2)  # two independent streams
+    policy = env.unwrapped.scripted_policy(int(policy_seed))
+    obs, info = env.reset(seed=int(env_seed))
     policy.reset()
     start = env.unwrapped.cube_positions
     out.mkdir(parents=True, exist_ok=True)

@@ -87,10 +87,10 @@ class CubeCollector:
         self._before_action()
         if self.oracle.done:
             self._start(self._choose_target(first=False))
-        action = self.oracle.act(self._arm_state(self.target.cube), self.target.pos, self.target.yaw)
-        if self.rng.uniform() < self.settings.p_random_action:
+        if self.rng.uniform() < self.settings.p_random_action:  # the oracle does not see this step
             action = self.rng.uniform(-1.0, 1.0, 5)
         else:
+            action = self.oracle.act(self._arm_state(self.target.cube), self.target.pos, self.target.yaw)
             action = action + self.rng.normal(0.0, 1.0, 5) * self.noise_std
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
@@ -141,6 +141,8 @@ class CubeCollector:
 class PickPlacePushCollector(CubeCollector):
     """PPP data: one random top cube per sub-task, pick-and-place (0.3) or push (0.7)."""
 
+    episode_length = 400  # the reference's PPP datasets: 7500 episodes x 400 steps
+
     def _p_stack(self, first: bool) -> float:
         if first:
             return self.settings.first_p_stack
@@ -173,11 +175,11 @@ class _Tower:
 class StackCollector(CubeCollector):
     """Stack data: towers of all cubes (with p_stack), else single pick-and-place moves."""
 
-    DEFAULT_P_STACK = {1: 0.0, 3: 0.9}
+    episode_length = 1000  # the reference's Stack datasets: 3000 episodes x 1000 steps
 
-    def _p_stack(self, first: bool) -> float:
-        if first:
-            return self.settings.first_p_stack
+    def _episode_p_stack(self) -> float:
+        """The reference's stacking probability, drawn once per episode: 2 cubes U(0, 0.25), 3 cubes 0.9,
+        4 cubes U(0.1, 0.5), otherwise 0.5 (1 cube: 0)."""
         if self.settings.p_stack is not None:
             return self.settings.p_stack
         n = self.env.num_cubes
@@ -185,11 +187,15 @@ class StackCollector(CubeCollector):
             return float(self.rng.uniform(0.0, 0.25))
         if n == 4:
             return float(self.rng.uniform(0.1, 0.5))
-        return self.DEFAULT_P_STACK.get(n, 0.5)
+        return {1: 0.0, 3: 0.9}.get(n, 0.5)
+
+    def _p_stack(self, first: bool) -> float:
+        return self.settings.first_p_stack if first else self.p_stack
 
     def _reset_episode_state(self) -> None:
         # The reference forgot this: an unfinished tower carried over into the next episode.
         self.tower: _Tower | None = None
+        self.p_stack = self._episode_p_stack()
 
     def _misplaced_level(self) -> int | None:
         """Lowest tower level whose cube is not within 2 cm of its place, or None."""

@@ -205,7 +205,9 @@ class CubeEnv(UR5eEnv):
         return -(1.0 - placed.mean(axis=-1))
 
     def compute_terminated(self, achieved_goal, desired_goal, info=None):
-        return bool(self.terminate_at_goal and self.cube_success(achieved_goal, desired_goal).all())
+        """Vectorised like compute_reward: True where every cube is placed, if terminate_at_goal."""
+        placed = self.cube_success(achieved_goal, desired_goal).all(axis=-1)
+        return np.logical_and(self.terminate_at_goal, placed)
 
     def compute_truncated(self, achieved_goal, desired_goal, info=None):
         return False  # the TimeLimit wrapper truncates
@@ -236,7 +238,10 @@ class CubeEnv(UR5eEnv):
         n = self.num_cubes
         m, d = self.model, self.data
 
-        palette = rng.permutation(len(layout.PALETTE))[:n] if self.random_colors else np.arange(n)
+        # Colours and identity slots come from their own generator, so that the physical episode (arm,
+        # goal, start) a seed gives is the same whatever the identity and colour options.
+        appearance = np.random.default_rng(rng.integers(2**63))
+        palette = appearance.permutation(len(layout.PALETTE))[:n] if self.random_colors else np.arange(n)
         self.colors = palette
         for i in range(n):
             rgba = layout.PALETTE[palette[i]][1]
@@ -248,7 +253,7 @@ class CubeEnv(UR5eEnv):
         if self.identity == "color":
             onehot[1 + np.arange(n), 1 + palette] = 1.0
         else:
-            slots = 1 + rng.permutation(self.num_identities - 1)[:n]
+            slots = 1 + appearance.permutation(self.num_identities - 1)[:n]
             onehot[1 + np.arange(n), slots] = 1.0
 
         mujoco.mj_resetData(m, d)
@@ -258,15 +263,21 @@ class CubeEnv(UR5eEnv):
 
         # Goal first: a random arm, the goal cube poses, two random actions to let the scene settle.
         if options and "goal_positions" in options:
-            goal = np.asarray(options["goal_positions"], dtype=np.float64)
+            goal = np.array(
+                options["goal_positions"], dtype=np.float64
+            )  # a copy: later edits must not leak in
             if goal.shape != (n, 3):
                 raise ValueError(f"goal_positions has shape {goal.shape}; expected ({n}, 3)")
+            if not np.all(np.isfinite(goal)):
+                raise ValueError(f"goal_positions {goal.tolist()} contains NaN or inf")
         else:
             goal = layout.sample_goal_positions(rng, n, self.goal_layout)
         self.goal_positions = goal
         self._random_arm_pose()
-        self._set_cube_poses(goal, rng.uniform(0, 2 * np.pi, n))
+        goal_yaws = rng.uniform(0, 2 * np.pi, n)
+        self._set_cube_poses(goal, goal_yaws)
         d.mocap_pos[self._marker_mocaps] = goal
+        d.mocap_quat[self._marker_mocaps] = [quat_of_yaw(yaw) for yaw in goal_yaws]
         mujoco.mj_forward(m, d)
         for _ in range(2):
             self._simulate(rng.uniform(-1.0, 1.0, 5))
@@ -281,6 +292,7 @@ class CubeEnv(UR5eEnv):
             rng.uniform(0, 2 * np.pi, n),
         )
         d.mocap_pos[self._marker_mocaps] = goal
+        d.mocap_quat[self._marker_mocaps] = [quat_of_yaw(yaw) for yaw in goal_yaws]
         mujoco.mj_forward(m, d)
         self._prev_cube_pos = self.cube_positions
         obs = self._obs()
@@ -294,7 +306,7 @@ class CubeEnv(UR5eEnv):
         self._simulate(self.check_action(action))
         obs = self._obs()
         cube_pos = obs["achieved_goal"].reshape(-1, 3)
-        moved = bool(np.any(np.abs(cube_pos - self._prev_cube_pos) >= 1e-4))
+        moved = bool(np.any(np.linalg.norm(cube_pos - self._prev_cube_pos, axis=1) >= 1e-4))
         self._prev_cube_pos = cube_pos.copy()
         placed = self._cubes_placed(obs["achieved_goal"])
         terminated = bool(self.terminate_at_goal and placed.all())

@@ -2,7 +2,8 @@
 
 An oracle maps the current effector and cube state to an action in [-1, 1]^5. Position actions are
 ``gain * diff`` where a difference shorter than ``MIN_NORM`` is stretched to that length, so the oracle
-almost always moves at full speed (5 cm per step). Gripper action -1 opens, +1 closes.
+almost always asks for the full 5 cm step (the arm then moves about 2 cm per step).
+Gripper action -1 opens, +1 closes.
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 # Keep this fraction of each mesh's triangles, but never fewer than MIN_FACES: small parts
-# (finger pads) stay as they are. 0.16 takes the arm and gripper from 185k to about 30k faces.
+# (finger pads) stay as they are. 0.16 takes the arm and gripper from 185k to about 20k faces.
 KEEP_FRACTION = 0.16
 MIN_FACES = 200
 # Vertices closer than this are welded before simplifying. The asset meshes have seams of

@@ -1,0 +1,205 @@
+"""A dataset directory: ``metadata.json`` plus one file per complete episode.
+
+::
+
+    DIR/metadata.json             env ID and kwargs, collector and settings, seed, versions, splits, keys
+    DIR/episodes/train-000000.zip one episode (see episode_file.py), written atomically
+    DIR/episodes/val-000000.zip
+
+An episode of T transitions holds T + 1 frames of every ``observations/...`` key (the observation
+before each action, then the final one) and T values of ``actions``, ``rewards``, ``terminations``,
+``truncations`` and ``infos/...``: the same layout as Minari episodes. The episodes present on disk
+*are* the dataset: the metadata says what was asked for, and ``validate`` reports any gap.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from hecrl_data.envs import make_env
+from hecrl_data.episode_file import FORMAT_VERSION, DatasetError, EpisodeFile
+
+METADATA_FILE = "metadata.json"
+EPISODE_DIR = "episodes"
+SPLITS = ("train", "val")
+_EPISODE_NAME = re.compile(r"^(train|val)-(\d{6})\.zip$")
+
+
+def episode_path(root: Path, split: str, index: int) -> Path:
+    return Path(root) / EPISODE_DIR / f"{split}-{index:06d}.zip"
+
+
+def write_metadata(root: Path, metadata: dict) -> None:
+    """Write ``metadata.json`` atomically (temporary file, fsync, rename)."""
+    path = Path(root) / METADATA_FILE
+    tmp = path.with_name(f".{METADATA_FILE}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(metadata, indent=2, sort_keys=True))
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Dataset:
+    """Read access to a dataset directory (episodes, concatenated keys, the env it came from)."""
+
+    def __init__(self, path: str | Path):
+        self.root = Path(path)
+        if not self.root.is_dir():
+            raise DatasetError(f"dataset directory {self.root} does not exist")
+        meta_path = self.root / METADATA_FILE
+        if not meta_path.is_file():
+            raise DatasetError(f"{self.root} is not a dataset: {METADATA_FILE} is missing")
+        try:
+            self.metadata = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as error:
+            raise DatasetError(f"{meta_path} is not valid JSON ({error})") from error
+        if self.metadata.get("format") != FORMAT_VERSION:
+            raise DatasetError(
+                f"{meta_path}: format {self.metadata.get('format')!r}; "
+                f"this hecrl-data reads format {FORMAT_VERSION}"
+            )
+        self._present = self._scan()
+
+    def _scan(self) -> dict[str, list[int]]:
+        present: dict[str, list[int]] = {split: [] for split in SPLITS}
+        folder = self.root / EPISODE_DIR
+        if folder.is_dir():
+            for name in os.listdir(folder):
+                match = _EPISODE_NAME.match(name)
+                if match:
+                    present[match.group(1)].append(int(match.group(2)))
+        return {split: sorted(indices) for split, indices in present.items()}
+
+    # ----- what is there -----
+    @property
+    def env_id(self) -> str:
+        """The module-qualified Gymnasium ID, e.g. ``hecrl_envs:HECRL/PPP-Cube-3-v0``."""
+        return self.metadata["env_id"]
+
+    @property
+    def env_kwargs(self) -> dict:
+        return dict(self.metadata.get("env_kwargs", {}))
+
+    def episodes(self, split: str = "train") -> list[int]:
+        """Indices of the complete episodes of ``split`` present on disk."""
+        if split not in SPLITS:
+            raise ValueError(f"split {split!r} is not one of {SPLITS}")
+        return list(self._present[split])
+
+    def requested(self, split: str = "train") -> int:
+        return int(self.metadata.get("episodes", {}).get(split, 0))
+
+    def keys(self) -> dict[str, dict]:
+        """Per-frame ``shape``/``dtype`` of every stored key (from the metadata)."""
+        return self.metadata.get("keys", {})
+
+    def __len__(self) -> int:
+        return len(self._present["train"])
+
+    # ----- reading -----
+    def open_episode(self, index: int, split: str = "train") -> EpisodeFile:
+        path = episode_path(self.root, split, index)
+        if not path.is_file():
+            raise DatasetError(f"{path}: episode {index} of split {split!r} is not in the dataset")
+        return EpisodeFile(path)
+
+    def episode_length(self, index: int, split: str = "train") -> int:
+        """Transitions in one episode (reads only the file's index)."""
+        with self.open_episode(index, split) as ep:
+            return ep.length("actions")
+
+    def episode(self, index: int, split: str = "train") -> dict[str, np.ndarray]:
+        """Every key of one episode, as arrays."""
+        with self.open_episode(index, split) as ep:
+            return ep.read_all()
+
+    def iter_episodes(self, split: str = "train") -> Iterator[dict[str, np.ndarray]]:
+        for index in self.episodes(split):
+            yield self.episode(index, split)
+
+    def load(self, keys: list[str], split: str = "train") -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Concatenate ``keys`` over the split's episodes; also returns each episode's transition count.
+
+        Meant for small keys (states, actions, achieved goals): the result is held in RAM.
+        """
+        parts: dict[str, list[np.ndarray]] = {key: [] for key in keys}
+        lengths = []
+        for index in self.episodes(split):
+            with self.open_episode(index, split) as ep:
+                for key in keys:
+                    parts[key].append(ep.read(key))
+                lengths.append(ep.length("actions"))
+        if not lengths:
+            raise DatasetError(f"{self.root}: split {split!r} has no complete episodes")
+        return {key: np.concatenate(values) for key, values in parts.items()}, np.array(
+            lengths, dtype=np.int64
+        )
+
+    def make_env(self, **overrides) -> gym.Env:
+        """The environment the data came from (``gymnasium.make`` of the recorded ID and kwargs)."""
+        return make_env(self.env_id, **{**self.env_kwargs, **overrides})
+
+    def summary(self) -> dict:
+        """Counts, sizes and shapes, for ``hecrl-data info``."""
+        files = [episode_path(self.root, s, i) for s in SPLITS for i in self._present[s]]
+        size = sum(f.stat().st_size for f in files)
+        transitions = self.metadata.get("transitions", {})
+        total = sum(int(v) for v in transitions.values()) if transitions else None
+        return {
+            "path": str(self.root),
+            "env_id": self.env_id,
+            "env_kwargs": self.env_kwargs,
+            "collector": self.metadata.get("collector"),
+            "seed": self.metadata.get("seed"),
+            "episodes_present": {s: len(self._present[s]) for s in SPLITS},
+            "episodes_requested": {s: self.requested(s) for s in SPLITS},
+            "transitions": transitions,
+            "bytes_on_disk": size,
+            "bytes_per_transition": round(size / total, 1) if total else None,
+            "keys": self.keys(),
+        }
+
+    def validate(self) -> list[str]:
+        """Check every episode file and the split sizes; the problems found, each with its location."""
+        problems = []
+        for split in SPLITS:
+            missing = sorted(set(range(self.requested(split))) - set(self._present[split]))
+            if missing:
+                problems.append(
+                    f"split {split!r}: {len(missing)} of {self.requested(split)} requested episodes are "
+                    f"missing (first: {episode_path(self.root, split, missing[0])}); "
+                    "`hecrl-collect --resume` completes them"
+                )
+            for index in self._present[split]:
+                try:
+                    with self.open_episode(index, split) as ep:
+                        ep.verify()
+                        _check_episode(ep, self.keys())
+                except DatasetError as error:
+                    problems.append(str(error))
+        return problems
+
+
+def _check_episode(ep: EpisodeFile, keys: dict[str, dict]) -> None:
+    steps = ep.length("actions")
+    for key, spec in keys.items():
+        entry = ep.index.get(key)
+        if entry is None:
+            raise DatasetError(f"{ep.path}: key {key!r} is missing")
+        expected = steps + 1 if key.startswith("observations") else steps
+        if (
+            entry["shape"][0] != expected
+            or entry["shape"][1:] != spec["shape"]
+            or entry["dtype"] != spec["dtype"]
+        ):
+            raise DatasetError(
+                f"{ep.path}: key {key!r} has shape {entry['shape']} {entry['dtype']}, expected "
+                f"[{expected}, *{spec['shape']}] {spec['dtype']}"
+            )
