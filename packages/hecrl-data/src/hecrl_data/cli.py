@@ -29,7 +29,7 @@ class Info:
 
 @dataclass
 class Validate:
-    """Check every episode file (CRC, sizes, shapes) and the split sizes; exit 1 on the first problem."""
+    """Check every episode file (CRC, sizes, shapes); exit 1 if one is bad. Also reports missing episodes."""
 
     path: tyro.conf.Positional[Path]
 
@@ -74,6 +74,12 @@ def run(command) -> int:
             return 1
         present = {s: len(dataset.episodes(s)) for s in ("train", "val")}
         print(f"OK: {command.path} ({present['train']} train and {present['val']} val episodes checked)")
+        for split, missing in dataset.missing().items():
+            if missing:
+                print(
+                    f"INCOMPLETE: split {split!r} lacks {len(missing)} of {dataset.requested(split)} "
+                    f"requested episodes (first: {missing[0]}); `hecrl-collect ... --resume` collects them"
+                )
     elif isinstance(command, ToMinari):
         from hecrl_data.minari_io import to_minari
 
@@ -95,3 +101,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"error: {error}", file=sys.stderr)
         code = 2
     sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

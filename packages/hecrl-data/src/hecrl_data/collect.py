@@ -184,7 +184,7 @@ def collect(config: CollectConfig) -> Dataset:
     requested = {"train": config.episodes, "val": int(round(config.val_fraction * config.episodes))}
 
     root = Path(config.out)
-    metadata = {
+    metadata = {  # (JSON round trip below: tuples become lists, as they will be on disk)
         "format": FORMAT_VERSION,
         "env_id": env_id,
         "env_kwargs": env_kwargs,
@@ -193,6 +193,7 @@ def collect(config: CollectConfig) -> Dataset:
         "seed": config.seed,
         "episodes": requested,
     }
+    metadata = json.loads(json.dumps(metadata))
     if (root / "metadata.json").exists():
         if not config.resume:
             raise DatasetError(
@@ -246,3 +247,7 @@ def main(argv: list[str] | None = None) -> None:
     config = tyro.cli(CollectConfig, args=argv)
     dataset = collect(config)
     print(json.dumps({k: v for k, v in dataset.summary().items() if k != "keys"}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

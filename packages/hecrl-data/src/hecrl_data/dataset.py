@@ -166,17 +166,17 @@ class Dataset:
             "keys": self.keys(),
         }
 
+    def missing(self) -> dict[str, list[int]]:
+        """Requested episodes not (yet) on disk, per split: what ``hecrl-collect --resume`` would collect."""
+        return {s: sorted(set(range(self.requested(s))) - set(self._present[s])) for s in SPLITS}
+
     def validate(self) -> list[str]:
-        """Check every episode file and the split sizes; the problems found, each with its location."""
+        """Check every episode file present; the problems found, each naming its file.
+
+        Missing episodes (an interrupted collection) are not problems: see ``missing``.
+        """
         problems = []
         for split in SPLITS:
-            missing = sorted(set(range(self.requested(split))) - set(self._present[split]))
-            if missing:
-                problems.append(
-                    f"split {split!r}: {len(missing)} of {self.requested(split)} requested episodes are "
-                    f"missing (first: {episode_path(self.root, split, missing[0])}); "
-                    "`hecrl-collect --resume` completes them"
-                )
             for index in self._present[split]:
                 try:
                     with self.open_episode(index, split) as ep:

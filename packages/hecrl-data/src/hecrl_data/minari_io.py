@@ -9,6 +9,7 @@ the round trip is exact, array for array.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -80,16 +81,11 @@ def to_minari(dataset: Dataset, dataset_id: str, split: str = "train") -> Path:
             for k, i in enumerate(indices[start : start + _BATCH], start)
         ]
         if minari_dataset is None:
-            minari_dataset = minari.create_dataset_from_buffers(
-                dataset_id,
-                buffers,
-                env=env,
-                observation_space=env.observation_space,
-                action_space=env.action_space,
-                algorithm_name=(dataset.metadata.get("collector") or {}).get("name"),
-                description=f"Converted by hecrl-data from {dataset.root} (split {split!r}).",
-                jpeg_encoding=False,
-            )
+            with warnings.catch_warnings():  # Minari's advice to name an author and a code link
+                warnings.filterwarnings(
+                    "ignore", message=r"`(author|author_email|code_permalink)` is set to None"
+                )
+                minari_dataset = _create(minari, dataset_id, buffers, env, dataset, split)
         else:
             minari_dataset.update_dataset_from_buffer(buffers)
     env.close()
@@ -97,6 +93,20 @@ def to_minari(dataset: Dataset, dataset_id: str, split: str = "train") -> Path:
     sidecar = {**dataset.metadata, "minari_split": split, "minari_episode_indices": indices}
     (path / SIDECAR).write_text(json.dumps(sidecar, indent=2, sort_keys=True))
     return path
+
+
+def _create(minari, dataset_id, buffers, env, dataset: Dataset, split: str):
+    return minari.create_dataset_from_buffers(
+        dataset_id,
+        buffers,
+        env=env,
+        eval_env=env.spec,
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        algorithm_name=(dataset.metadata.get("collector") or {}).get("name"),
+        description=f"Converted by hecrl-data from {dataset.root} (split {split!r}).",
+        jpeg_encoding=False,
+    )
 
 
 def from_minari(dataset_id: str, out: Path) -> Dataset:
