@@ -6,6 +6,9 @@ compressed)::
     index.json         {"format": 1, "keys": {key: {"shape", "dtype", "chunks": [[start, n], ...]}}}
     <key>/<start>.zst  frames [start, start + n) of <key>, C-order bytes, zstd level 3
 
+A key whose frames are all equal (a goal image, the desired goal) is stored as one frame with
+``"constant": true`` in its index entry.
+
 Keys are ``/``-separated paths such as ``observations/observation`` or ``actions``. Chunks hold about
 ``CHUNK_BYTES`` of raw data, so a pixel series splits into chunks of ~10 frames (fast random reads)
 and a state series is one chunk. The zip's CRC-32 of every member catches corrupted or truncated
@@ -46,18 +49,31 @@ def write_episode(path: Path, arrays: dict[str, np.ndarray]) -> int:
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as archive:
         for key, array in arrays.items():
             array = np.ascontiguousarray(array)
-            step = frames_per_chunk(array.shape[1:], array.dtype)
-            chunks = []
-            for start in range(0, max(len(array), 1), step):
-                part = array[start : start + step]
-                archive.writestr(f"{key}/{start}.zst", compressor.compress(part.tobytes()))
-                chunks.append([start, len(part)])
-            index[key] = {"shape": list(array.shape), "dtype": array.dtype.str, "chunks": chunks}
+            entry = {"shape": list(array.shape), "dtype": array.dtype.str}
+            if _is_constant(array):  # e.g. the goal image: one frame stands for all
+                archive.writestr(f"{key}/0.zst", compressor.compress(array[:1].tobytes()))
+                entry.update(constant=True, chunks=[[0, 1]])
+            else:
+                step = frames_per_chunk(array.shape[1:], array.dtype)
+                entry["chunks"] = []
+                for start in range(0, max(len(array), 1), step):
+                    part = array[start : start + step]
+                    archive.writestr(f"{key}/{start}.zst", compressor.compress(part.tobytes()))
+                    entry["chunks"].append([start, len(part)])
+            index[key] = entry
         archive.writestr("index.json", json.dumps({"format": FORMAT_VERSION, "keys": index}))
     with open(tmp, "rb+") as f:  # the bytes must be on disk before the rename makes the episode visible
         os.fsync(f.fileno())
     os.replace(tmp, path)
     return path.stat().st_size
+
+
+def _is_constant(array: np.ndarray) -> bool:
+    if len(array) < 2 or not (
+        np.array_equal(array[0], array[-1]) and np.array_equal(array[0], array[len(array) // 2])
+    ):
+        return False  # the cheap checks reject most series at once
+    return bool((array == array[0]).all())
 
 
 class EpisodeFile:
@@ -106,6 +122,8 @@ class EpisodeFile:
             raise DatasetError(
                 f"{self.path}: frames [{start}, {stop}) of {key!r} out of range (length {total})"
             )
+        if entry.get("constant"):
+            return np.repeat(self._chunk(key, 0, 1, entry), stop - start, axis=0)
         parts = [
             self._chunk(key, first, count, entry)[max(start - first, 0) : stop - first]
             for first, count in entry["chunks"]

@@ -139,12 +139,12 @@ class FrameStream:
             for frames in incoming:
                 if buffer is None:
                     buffer = np.empty((self.buffer_frames, *frames.shape[1:]), dtype=frames.dtype)
-                for frame in frames:
-                    if filled < self.buffer_frames:
-                        buffer[filled] = frame
-                        filled += 1
-                    else:
-                        buffer[self.rng.integers(self.buffer_frames)] = frame
+                fill = min(len(frames), self.buffer_frames - filled)  # first fill the buffer in order,
+                buffer[filled : filled + fill] = frames[:fill]
+                filled += fill
+                rest = frames[fill:]  # then overwrite random slots
+                if len(rest):
+                    buffer[self.rng.integers(self.buffer_frames, size=len(rest))] = rest
             if filled < min(self.buffer_frames, self.batch_size):
                 continue
             yield buffer[self.rng.integers(filled, size=self.batch_size)]
