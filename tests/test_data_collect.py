@@ -206,3 +206,37 @@ def test_unregistered_env_id_in_a_dataset(state_dataset, tmp_path):
 
     with pytest.raises(gym.error.NameNotFound, match="no_such_package:Alien-v0"):
         Dataset(ds.root).make_env()
+
+
+def test_hecrl_data_never_imports_hecrl_envs():
+    code = (
+        "import sys\n"
+        "import hecrl_data.cli, hecrl_data.collect, hecrl_data.dataset, hecrl_data.envs\n"
+        "import hecrl_data.minari_io, hecrl_data.pool, hecrl_data.sampler\n"
+        "print('hecrl_envs' in sys.modules)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False"
+
+
+def test_cli_help_and_kwargs(tmp_path):
+    help_text = subprocess.run(
+        [sys.executable, "-m", "hecrl_data.collect", "--help"], capture_output=True, text=True
+    )
+    assert (
+        help_text.returncode == 0 and "--val-fraction" in help_text.stdout and "--resume" in help_text.stdout
+    )
+    ds = collect(
+        small_config(
+            tmp_path / "kw",
+            episodes=1,
+            val_fraction=0.0,
+            episode_length=5,
+            env_kwargs={"identity": "random_slot"},
+            policy_kwargs={"p_random_action": 0.5},
+        )
+    )
+    assert ds.metadata["env_kwargs"]["identity"] == "random_slot"
+    assert ds.metadata["collector"]["settings"]["p_random_action"] == 0.5
+    assert ds.episode(0)["observations/observation"].shape == (6, 2, 15)

@@ -30,7 +30,7 @@ def qualified_env_id(env_id: str) -> str:
     if env_id not in gym.registry:
         raise gym.error.NameNotFound(
             f"environment {env_id!r} is not registered and no installed package registers it; "
-            "install its package or pass it as 'module:ID' (e.g. 'hecrl_envs:HECRL/PPP-Cube-3-v0')"
+            "install its package or pass it as 'module:ID' (the module whose import registers it)"
         )
     entry_point = gym.registry[env_id].entry_point
     if not isinstance(entry_point, str):
