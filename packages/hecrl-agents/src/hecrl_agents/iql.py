@@ -1,0 +1,298 @@
+"""Goal-conditioned IQL (GCIQL) and HIQL on flat observations, as the reference implements them.
+
+One update = V, then Q, then the actor (then HIQL's high level), then a Polyak step of the target
+critics, each with its own Adam (lr 3e-4) and a global grad-norm clip of 20:
+
+- V: expectile regression (tau = 0.9) toward min(target Q1, target Q2)(s, a, g_v);
+- Q: both critics toward y = clip(r + gamma * mask * V(s', g_v), -100, 0), with the *just updated* V;
+  the loss is the sum of the two MSEs;
+- actor (DDPG+BC): -mean(Q1(s, pi(s, g), g)) / mean(|Q1|).detach() + alpha * mean((pi(s, g) - a)^2),
+  Q1 frozen; GCIQL uses the policy goal g_pi, HIQL's low level the subgoal s_{min(i + K, t_g)};
+- HIQL high level (AWR): ĝ = GoalActor(s, g_pi) regressed onto the subgoal with weights
+  min(exp(beta * (V(s_sub, g_pi) - V(s, g_pi))), 100), beta = 3.
+
+Observations are normalised (``ObsNormalizer``) and flattened inside the agent; batches are the
+``GoalConditionedSampler``'s.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from hecrl_agents.networks import Actor, GoalActor, TwinQ, ValueNet
+from hecrl_agents.normalizer import ObsNormalizer
+
+
+@dataclass
+class IQLConfig:
+    """Hyperparameters shared by GCIQL and HIQL (defaults: the paper's, PPP-Cube state)."""
+
+    lr: float = 3e-4
+    """Adam learning rate of every network."""
+    discount: float = 0.99
+    """gamma."""
+    expectile: float = 0.9
+    """tau of the expectile value loss."""
+    target_update_rate: float = 0.005
+    """Polyak rate of the target critics."""
+    alpha: float = 0.1
+    """Weight of the behaviour-cloning term of DDPG+BC."""
+    grad_clip: float = 20.0
+    """Global gradient-norm clip per network."""
+    awr_beta: float = 3.0
+    """HIQL: inverse temperature of the high-level AWR weights."""
+    awr_max_weight: float = 100.0
+    """HIQL: AWR weights are clipped at this value."""
+    awr_reference_broadcast: bool = False
+    """HIQL: reproduce the reference's bug that turns the AWR loss into mean(w) * mean(loss)."""
+    hidden_dim: int = 512
+    """Width of every hidden layer."""
+    num_layers: int = 4
+    """Hidden layers per network."""
+    subgoal_steps: int = 25
+    """HIQL, test time: a new subgoal every this many steps (T_sg)."""
+    num_subgoals: int = 32
+    """HIQL, test time: after this many subgoals the agent heads for the goal itself."""
+
+
+def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float) -> float:
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(params, clip)
+    optimizer.step()
+    return float(norm)
+
+
+class GCIQL(nn.Module):
+    """Goal-conditioned IQL with a DDPG+BC actor, on flat (flattened) observations."""
+
+    hierarchical = False
+
+    def __init__(
+        self,
+        obs_shape: tuple[int, ...],
+        action_dim: int,
+        normalizer: ObsNormalizer,
+        config: IQLConfig | None = None,
+        seed: int = 0,
+    ):
+        super().__init__()
+        self.config = config or IQLConfig()
+        self.obs_shape = tuple(obs_shape)
+        self.action_dim = action_dim
+        self.normalizer = normalizer
+        obs_dim = int(np.prod(obs_shape))
+        with torch.random.fork_rng(devices=[]):  # seeded initialisation without touching the global RNG
+            torch.manual_seed(seed)
+            size = {"hidden": self.config.hidden_dim, "depth": self.config.num_layers}
+            self.actor = Actor(obs_dim, obs_dim, action_dim, **size)
+            self.value = ValueNet(obs_dim, obs_dim, **size)
+            self.critic = TwinQ(obs_dim, obs_dim, action_dim, **size)
+            self._build_extra(obs_dim, size)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        lr = self.config.lr
+        self.optimizers = {
+            "actor": torch.optim.Adam(self.actor.parameters(), lr=lr),
+            "value": torch.optim.Adam(self.value.parameters(), lr=lr),
+            "critic": torch.optim.Adam(self.critic.parameters(), lr=lr),
+        }
+        self._add_optimizers(lr)
+        self.reset_episode()
+
+    def _build_extra(self, obs_dim: int, size: dict) -> None:
+        pass
+
+    def _add_optimizers(self, lr: float) -> None:
+        pass
+
+    # ----- data -----
+    def prepare(self, x) -> torch.Tensor:
+        """Normalise and flatten observations (B, *obs_shape) -> (B, D)."""
+        x = torch.as_tensor(x, dtype=torch.float32, device=self.normalizer.mean.device)
+        if tuple(x.shape[1:]) != self.obs_shape:
+            raise ValueError(
+                f"observations of shape {tuple(x.shape[1:])}; this agent was built for {self.obs_shape}"
+            )
+        return self.normalizer(x).flatten(1)
+
+    def _batch(self, batch: dict) -> dict[str, torch.Tensor]:
+        device = self.normalizer.mean.device
+        out = {
+            k: self.prepare(batch[k])
+            for k in ("observations", "next_observations", "value_goals", "policy_goals", "subgoals")
+        }
+        for key in ("actions", "rewards", "masks"):
+            out[key] = torch.as_tensor(batch[key], dtype=torch.float32, device=device)
+        return out
+
+    # ----- losses -----
+    def update(self, batch: dict) -> dict[str, float]:
+        """One gradient step of every network on a sampler batch; returns scalar diagnostics."""
+        cfg = self.config
+        b = self._batch(batch)
+        s, a, g_v = b["observations"], b["actions"], b["value_goals"]
+        metrics = {}
+
+        with torch.no_grad():
+            target_q = self.target_critic(s, a, g_v).min(dim=0).values
+        v = self.value(s, g_v)
+        u = target_q - v
+        value_loss = (torch.abs(cfg.expectile - (u < 0).float()) * u.square()).mean()
+        metrics["value/grad_norm"] = _step(
+            self.optimizers["value"], value_loss, self.value.parameters(), cfg.grad_clip
+        )
+        metrics.update(
+            {
+                "value/loss": float(value_loss.detach()),
+                "value/mean": float(v.detach().mean()),
+                "value/min": float(v.detach().min()),
+                "value/max": float(v.detach().max()),
+            }
+        )
+
+        with torch.no_grad():
+            next_v = self.value(b["next_observations"], g_v)
+            y = torch.clamp(
+                b["rewards"] + cfg.discount * b["masks"] * next_v, -1.0 / (1.0 - cfg.discount), 0.0
+            )
+        q = self.critic(s, a, g_v)
+        critic_loss = (q - y).square().mean(dim=1).sum()
+        metrics["critic/grad_norm"] = _step(
+            self.optimizers["critic"], critic_loss, self.critic.parameters(), cfg.grad_clip
+        )
+        metrics.update(
+            {
+                "critic/loss": float(critic_loss.detach()),
+                "critic/q_mean": float(q.detach().mean()),
+                "critic/target_mean": float(y.detach().mean()),
+            }
+        )
+
+        actor_goal = b["subgoals"] if self.hierarchical else b["policy_goals"]
+        actor_loss, actor_metrics = self._actor_loss(s, a, actor_goal)
+        metrics["actor/grad_norm"] = _step(
+            self.optimizers["actor"], actor_loss, self.actor.parameters(), cfg.grad_clip
+        )
+        metrics.update(actor_metrics)
+
+        metrics.update(self._extra_update(b))
+
+        with torch.no_grad():
+            rate = cfg.target_update_rate
+            for target, online in zip(self.target_critic.parameters(), self.critic.parameters(), strict=True):
+                target.mul_(1.0 - rate).add_(online, alpha=rate)
+        return metrics
+
+    def _actor_loss(self, s, a, goal):
+        pi = self.actor(s, goal)
+        self.critic.requires_grad_(False)  # Q1 is a fixed critic for this loss
+        q = self.critic.q1(s, pi, goal)
+        self.critic.requires_grad_(True)
+        q_term = -q.mean() / (q.abs().mean().detach() + 1e-6)
+        bc = (pi - a).square().mean()
+        loss = q_term + self.config.alpha * bc
+        return loss, {
+            "actor/loss": float(loss.detach()),
+            "actor/q_term": float(q_term.detach()),
+            "actor/bc_mse": float(bc.detach()),
+        }
+
+    def _extra_update(self, b: dict) -> dict[str, float]:
+        return {}
+
+    # ----- acting -----
+    def reset_episode(self) -> None:
+        """Forget per-episode state (HIQL's subgoal schedule); call at every env reset."""
+        self._t = 0
+        self._subgoal = None
+
+    @torch.no_grad()
+    def act(self, observation, goal) -> np.ndarray:
+        """Deterministic actions for a batch of (observation, goal) pairs, each (B, *obs_shape)."""
+        s, g = self.prepare(observation), self.prepare(goal)
+        return self.actor(s, g).cpu().numpy()
+
+    @torch.no_grad()
+    def values(self, observation, goal) -> np.ndarray:
+        return self.value(self.prepare(observation), self.prepare(goal)).cpu().numpy()
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """Stable-Baselines3-style ``predict`` on a Dict observation with ``observation`` and ``goal`` keys.
+
+        Accepts one observation or a batch (a leading axis); returns (action, None).
+        """
+        obs, goal = np.asarray(observation["observation"]), np.asarray(observation["goal"])
+        single = obs.shape == self.obs_shape
+        if episode_start is not None and np.any(episode_start):
+            self.reset_episode()
+        actions = self.act(obs[None] if single else obs, goal[None] if single else goal)
+        return (actions[0] if single else actions), None
+
+    # ----- checkpoints -----
+    def checkpoint(self) -> dict:
+        return {
+            "agent": type(self).__name__,
+            "config": asdict(self.config),
+            "obs_shape": list(self.obs_shape),
+            "action_dim": self.action_dim,
+            "model": self.state_dict(),
+            "optimizers": {name: opt.state_dict() for name, opt in self.optimizers.items()},
+        }
+
+    def load_checkpoint(self, checkpoint: dict) -> None:
+        if tuple(checkpoint["obs_shape"]) != self.obs_shape or checkpoint["action_dim"] != self.action_dim:
+            raise ValueError(
+                f"checkpoint is for observations {tuple(checkpoint['obs_shape'])} and "
+                f"{checkpoint['action_dim']}-D "
+                f"actions; this agent has {self.obs_shape} and {self.action_dim}-D"
+            )
+        self.load_state_dict(checkpoint["model"])
+        for name, state in checkpoint["optimizers"].items():
+            self.optimizers[name].load_state_dict(state)
+
+
+class HIQL(GCIQL):
+    """HIQL: GCIQL's value learning, a low-level actor on subgoals and an AWR subgoal policy."""
+
+    hierarchical = True
+
+    def _build_extra(self, obs_dim: int, size: dict) -> None:
+        self.goal_actor = GoalActor(obs_dim, obs_dim, **size)
+
+    def _add_optimizers(self, lr: float) -> None:
+        self.optimizers["goal_actor"] = torch.optim.Adam(self.goal_actor.parameters(), lr=lr)
+
+    def _extra_update(self, b: dict) -> dict[str, float]:
+        cfg = self.config
+        s, g, sub = b["observations"], b["policy_goals"], b["subgoals"]
+        with torch.no_grad():
+            advantage = self.value(sub, g) - self.value(s, g)
+            weight = torch.clamp(torch.exp(cfg.awr_beta * advantage), max=cfg.awr_max_weight)
+        per_sample = (self.goal_actor(s, g) - sub).square().mean(dim=-1)
+        if cfg.awr_reference_broadcast:
+            loss = weight.mean() * per_sample.mean()  # what the reference's (B,1) x (B,) broadcast computes
+        else:
+            loss = (weight * per_sample).mean()
+        norm = _step(self.optimizers["goal_actor"], loss, self.goal_actor.parameters(), cfg.grad_clip)
+        return {
+            "goal_actor/loss": float(loss.detach()),
+            "goal_actor/weight_mean": float(weight.detach().mean()),
+            "goal_actor/grad_norm": norm,
+        }
+
+    @torch.no_grad()
+    def act(self, observation, goal) -> np.ndarray:
+        """Actions toward the current subgoal: a new one every ``subgoal_steps`` steps, then the goal."""
+        cfg = self.config
+        s, g = self.prepare(observation), self.prepare(goal)
+        if self._t >= cfg.subgoal_steps * cfg.num_subgoals:
+            self._subgoal = g
+        elif self._t % cfg.subgoal_steps == 0 or self._subgoal is None:
+            self._subgoal = self.goal_actor(s, g)
+        self._t += 1
+        return self.actor(s, self._subgoal).cpu().numpy()
