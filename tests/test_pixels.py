@@ -56,6 +56,8 @@ def test_render_returns_front_view():
     frame = env.render()
     assert frame.shape == (128, 128, 3) and frame.dtype == np.uint8
     np.testing.assert_array_equal(frame, env.render_views([0])[0])
+    _, info = env.reset(seed=1)
+    assert info["goal_frame"].shape == (128, 128, 3) and not np.array_equal(info["goal_frame"], env.render())
 
 
 def test_render_quality_never_changes_physics():

@@ -27,6 +27,8 @@ from torch import nn
 from hecrl_agents.networks import Actor, GoalActor, TwinQ, ValueNet
 from hecrl_agents.normalizer import ObsNormalizer
 
+FUSED_ADAM = True  # one fused kernel per optimiser step (CPU and CUDA); same maths as the default Adam
+
 
 @dataclass
 class IQLConfig:
@@ -50,6 +52,8 @@ class IQLConfig:
     """HIQL: AWR weights are clipped at this value."""
     awr_reference_broadcast: bool = False
     """HIQL: reproduce the reference's bug that turns the AWR loss into mean(w) * mean(loss)."""
+    precision: str = "bfloat16"
+    """Matmul precision of the hidden layers: bfloat16 (autocast) or float32."""
     hidden_dim: int = 512
     """Width of every hidden layer."""
     num_layers: int = 4
@@ -97,9 +101,9 @@ class GCIQL(nn.Module):
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         lr = self.config.lr
         self.optimizers = {
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=lr),
-            "value": torch.optim.Adam(self.value.parameters(), lr=lr),
-            "critic": torch.optim.Adam(self.critic.parameters(), lr=lr),
+            "actor": torch.optim.Adam(self.actor.parameters(), lr=lr, fused=FUSED_ADAM),
+            "value": torch.optim.Adam(self.value.parameters(), lr=lr, fused=FUSED_ADAM),
+            "critic": torch.optim.Adam(self.critic.parameters(), lr=lr, fused=FUSED_ADAM),
         }
         self._add_optimizers(lr)
         self.reset_episode()
@@ -113,6 +117,8 @@ class GCIQL(nn.Module):
     # ----- data -----
     def prepare(self, x) -> torch.Tensor:
         """Normalise and flatten observations (B, *obs_shape) -> (B, D)."""
+        if isinstance(x, np.ndarray):
+            x = np.ascontiguousarray(x)  # torch refuses negative strides (e.g. reversed views)
         x = torch.as_tensor(x, dtype=torch.float32, device=self.normalizer.mean.device)
         if tuple(x.shape[1:]) != self.obs_shape:
             raise ValueError(
@@ -138,11 +144,12 @@ class GCIQL(nn.Module):
         s, a, g_v = b["observations"], b["actions"], b["value_goals"]
         metrics = {}
 
-        with torch.no_grad():
-            target_q = self.target_critic(s, a, g_v).min(dim=0).values
-        v = self.value(s, g_v)
-        u = target_q - v
-        value_loss = (torch.abs(cfg.expectile - (u < 0).float()) * u.square()).mean()
+        with self.autocast():
+            with torch.no_grad():
+                target_q = self.target_critic(s, a, g_v).min(dim=0).values
+            v = self.value(s, g_v)
+            u = target_q - v
+            value_loss = (torch.abs(cfg.expectile - (u < 0).float()) * u.square()).mean()
         metrics["value/grad_norm"] = _step(
             self.optimizers["value"], value_loss, self.value.parameters(), cfg.grad_clip
         )
@@ -155,13 +162,14 @@ class GCIQL(nn.Module):
             }
         )
 
-        with torch.no_grad():
-            next_v = self.value(b["next_observations"], g_v)
-            y = torch.clamp(
-                b["rewards"] + cfg.discount * b["masks"] * next_v, -1.0 / (1.0 - cfg.discount), 0.0
-            )
-        q = self.critic(s, a, g_v)
-        critic_loss = (q - y).square().mean(dim=1).sum()
+        with self.autocast():  # a new autocast region: V's half-precision weight cache must not be stale
+            with torch.no_grad():
+                next_v = self.value(b["next_observations"], g_v)
+                y = torch.clamp(
+                    b["rewards"] + cfg.discount * b["masks"] * next_v, -1.0 / (1.0 - cfg.discount), 0.0
+                )
+            q = self.critic(s, a, g_v)
+            critic_loss = (q - y).square().mean(dim=1).sum()
         metrics["critic/grad_norm"] = _step(
             self.optimizers["critic"], critic_loss, self.critic.parameters(), cfg.grad_clip
         )
@@ -174,7 +182,8 @@ class GCIQL(nn.Module):
         )
 
         actor_goal = b["subgoals"] if self.hierarchical else b["policy_goals"]
-        actor_loss, actor_metrics = self._actor_loss(s, a, actor_goal)
+        with self.autocast():
+            actor_loss, actor_metrics = self._actor_loss(s, a, actor_goal)
         metrics["actor/grad_norm"] = _step(
             self.optimizers["actor"], actor_loss, self.actor.parameters(), cfg.grad_clip
         )
@@ -187,6 +196,12 @@ class GCIQL(nn.Module):
             for target, online in zip(self.target_critic.parameters(), self.critic.parameters(), strict=True):
                 target.mul_(1.0 - rate).add_(online, alpha=rate)
         return metrics
+
+    def autocast(self):
+        """bfloat16 matmuls (``precision="bfloat16"``: about 1.8x faster on CPUs with AMX, and on GPUs);
+        the output layers and all losses stay in float32."""
+        device = self.normalizer.mean.device.type
+        return torch.autocast(device, dtype=torch.bfloat16, enabled=self.config.precision == "bfloat16")
 
     def _actor_loss(self, s, a, goal):
         pi = self.actor(s, goal)
@@ -215,11 +230,13 @@ class GCIQL(nn.Module):
     def act(self, observation, goal) -> np.ndarray:
         """Deterministic actions for a batch of (observation, goal) pairs, each (B, *obs_shape)."""
         s, g = self.prepare(observation), self.prepare(goal)
-        return self.actor(s, g).cpu().numpy()
+        with self.autocast():
+            return self.actor(s, g).float().cpu().numpy()
 
     @torch.no_grad()
     def values(self, observation, goal) -> np.ndarray:
-        return self.value(self.prepare(observation), self.prepare(goal)).cpu().numpy()
+        with self.autocast():
+            return self.value(self.prepare(observation), self.prepare(goal)).float().cpu().numpy()
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """Stable-Baselines3-style ``predict`` on a Dict observation with ``observation`` and ``goal`` keys.
@@ -265,15 +282,18 @@ class HIQL(GCIQL):
         self.goal_actor = GoalActor(obs_dim, obs_dim, **size)
 
     def _add_optimizers(self, lr: float) -> None:
-        self.optimizers["goal_actor"] = torch.optim.Adam(self.goal_actor.parameters(), lr=lr)
+        self.optimizers["goal_actor"] = torch.optim.Adam(
+            self.goal_actor.parameters(), lr=lr, fused=FUSED_ADAM
+        )
 
     def _extra_update(self, b: dict) -> dict[str, float]:
         cfg = self.config
         s, g, sub = b["observations"], b["policy_goals"], b["subgoals"]
-        with torch.no_grad():
-            advantage = self.value(sub, g) - self.value(s, g)
-            weight = torch.clamp(torch.exp(cfg.awr_beta * advantage), max=cfg.awr_max_weight)
-        per_sample = (self.goal_actor(s, g) - sub).square().mean(dim=-1)
+        with self.autocast():
+            with torch.no_grad():
+                advantage = self.value(sub, g) - self.value(s, g)
+                weight = torch.clamp(torch.exp(cfg.awr_beta * advantage), max=cfg.awr_max_weight)
+            per_sample = (self.goal_actor(s, g) - sub).square().mean(dim=-1)
         if cfg.awr_reference_broadcast:
             loss = weight.mean() * per_sample.mean()  # what the reference's (B,1) x (B,) broadcast computes
         else:
@@ -290,9 +310,10 @@ class HIQL(GCIQL):
         """Actions toward the current subgoal: a new one every ``subgoal_steps`` steps, then the goal."""
         cfg = self.config
         s, g = self.prepare(observation), self.prepare(goal)
-        if self._t >= cfg.subgoal_steps * cfg.num_subgoals:
-            self._subgoal = g
-        elif self._t % cfg.subgoal_steps == 0 or self._subgoal is None:
-            self._subgoal = self.goal_actor(s, g)
-        self._t += 1
-        return self.actor(s, self._subgoal).cpu().numpy()
+        with self.autocast():
+            if self._t >= cfg.subgoal_steps * cfg.num_subgoals:
+                self._subgoal = g
+            elif self._t % cfg.subgoal_steps == 0 or self._subgoal is None:
+                self._subgoal = self.goal_actor(s, g).float()
+            self._t += 1
+            return self.actor(s, self._subgoal).float().cpu().numpy()

@@ -14,6 +14,15 @@ HIDDEN = 512
 DEPTH = 4
 
 
+class Float32Linear(nn.Linear):
+    """An output layer that always computes in float32, also inside a bfloat16 autocast region
+    (values of about -100 need more than bfloat16's 8 mantissa bits)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(x.device.type, enabled=False):
+            return super().forward(x.float())
+
+
 def mlp(
     in_dim: int, out_dim: int, layer_norm: bool, hidden: int = HIDDEN, depth: int = DEPTH
 ) -> nn.Sequential:
@@ -24,7 +33,7 @@ def mlp(
         if layer_norm:
             layers.append(nn.LayerNorm(hidden))
         width = hidden
-    layers.append(nn.Linear(width, out_dim))
+    layers.append(Float32Linear(width, out_dim))
     return nn.Sequential(*layers)
 
 

@@ -282,6 +282,7 @@ class CubeEnv(UR5eEnv):
         for _ in range(2):
             self._simulate(rng.uniform(-1.0, 1.0, 5))
         self._goal_obs = self._observe_modality()
+        goal_frame = self.render_views([0])[0] if self.render_mode == "rgb_array" else None
 
         # Then the initial state, independent of the goal.
         d.qpos[:], d.qvel[:] = qpos0, qvel0
@@ -298,6 +299,8 @@ class CubeEnv(UR5eEnv):
         obs = self._obs()
         info = self._info(self._cubes_placed(obs["achieved_goal"]), moved=False)
         info["colors"] = [layout.PALETTE[k][0] for k in palette]
+        if goal_frame is not None:
+            info["goal_frame"] = goal_frame  # what render() showed at the goal, for videos
         return obs, info
 
     def step(self, action):

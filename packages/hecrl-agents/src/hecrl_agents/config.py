@@ -1,0 +1,230 @@
+"""Experiment configs: dataclasses with one docstring per field, presets, files and key=value overrides.
+
+A run is described by ``TrainConfig``. It is built from (in order): the defaults, the named ``preset``
+(the paper's hyperparameters for one (environment, agent) pair), a config file (TOML or JSON, the same
+keys), then ``key=value`` overrides on the command line, with dotted keys for nested fields
+(``iql.alpha=0.2``). Unknown keys are an error that suggests the nearest valid key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hecrl_agents.iql import IQLConfig
+
+AGENTS = ("gciql", "hiql")
+
+
+@dataclass
+class EvalConfig:
+    """How checkpoints are evaluated (the paper: final-step success, no early termination)."""
+
+    episodes: int = 10
+    """Evaluation episodes (the paper: 100 for PPP-Cube, 200 for Stack-Cube)."""
+    max_steps: int | None = None
+    """Steps per episode; None = the env's registered limit (1000 for PPP-Cube-3)."""
+    seed: int = 10_000
+    """Episode k resets with seed + k, so every checkpoint sees the same tasks."""
+    videos: int = 2
+    """Episodes recorded as mp4 (the first ones), goal shown beside the observation."""
+    env_id: str | None = None
+    """Evaluate on another ID (e.g. a generalisation variant); None = the dataset's."""
+
+
+@dataclass
+class TrainConfig:
+    """One offline training run of a goal-conditioned agent on a hecrl-data dataset."""
+
+    dataset: str = ""
+    """Dataset directory (made by hecrl-collect)."""
+    agent: str = "gciql"
+    """Which agent: gciql or hiql."""
+    preset: str | None = None
+    """Named hyperparameter preset (see PRESETS), applied before the file and the overrides."""
+    out: str = "runs/train"
+    """Run directory: config.json, checkpoints/, tensorboard/, eval/."""
+    steps: int = 100_000
+    """Gradient updates (the paper: 2.5M for PPP-Cube)."""
+    batch_size: int = 512
+    """Batch size."""
+    seed: int = 0
+    """Seeds the networks and the batch sampler."""
+    device: str = "cpu"
+    """cpu or cuda."""
+    compile: bool = False
+    """Wrap the networks with torch.compile."""
+    log_every: int = 1000
+    """TensorBoard scalars every this many updates."""
+    eval_every: int = 50_000
+    """Evaluate (and save latest/best checkpoints) every this many updates, and at the end."""
+    subgoal_steps: int = 50
+    """K of the subgoal targets min(i + K, t_goal) (HIQL)."""
+    iql: IQLConfig = field(default_factory=IQLConfig)
+    """Agent hyperparameters."""
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    """Evaluation settings."""
+
+
+# The paper's hyperparameters per (environment, agent): only what differs from the defaults above.
+PRESETS: dict[str, dict] = {
+    "ppp-cube-state/gciql": {"agent": "gciql", "steps": 2_501_000, "iql.alpha": 0.1, "eval.episodes": 100},
+    "ppp-cube-state/hiql": {"agent": "hiql", "steps": 2_501_000, "iql.alpha": 0.1, "eval.episodes": 100},
+    "stack-cube-state/gciql": {"agent": "gciql", "steps": 3_001_000, "iql.alpha": 0.05, "eval.episodes": 200},
+    "stack-cube-state/hiql": {"agent": "hiql", "steps": 3_001_000, "iql.alpha": 0.2, "eval.episodes": 200},
+    # A short CPU run for the README and smoke tests (not a paper setting).
+    "smoke/gciql": {
+        "agent": "gciql",
+        "steps": 2_000,
+        "batch_size": 256,
+        "eval_every": 1_000,
+        "log_every": 100,
+        "eval.episodes": 2,
+        "eval.max_steps": 200,
+        "eval.videos": 1,
+    },
+}
+
+
+class ConfigError(ValueError):
+    """A config key or value that does not fit TrainConfig."""
+
+
+def _fields(cls) -> dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(cls)}
+
+
+def all_keys(cls=TrainConfig, prefix: str = "") -> list[str]:
+    keys = []
+    hints = typing.get_type_hints(cls)
+    for name in _fields(cls):
+        kind = hints[name]
+        if dataclasses.is_dataclass(kind):
+            keys += all_keys(kind, f"{prefix}{name}.")
+        else:
+            keys.append(prefix + name)
+    return keys
+
+
+def _convert(value, kind, key: str):
+    origin = typing.get_origin(kind)
+    args = [a for a in typing.get_args(kind) if a is not type(None)]
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            return None
+        return _convert(value, args[0], key)
+    try:
+        if kind is bool:
+            if isinstance(value, str):
+                if value.lower() in ("true", "1", "yes"):
+                    return True
+                if value.lower() in ("false", "0", "no"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if kind is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(str(value).replace("_", "")) if isinstance(value, str) else int(value)
+        if kind is float:
+            return float(value)
+        if kind is str:
+            return str(value)
+    except ValueError as error:
+        raise ConfigError(f"{key}={value!r} is not a valid {kind.__name__}") from error
+    raise ConfigError(f"{key}: cannot set a field of type {kind}")
+
+
+def set_key(config, key: str, value) -> None:
+    """Set a dotted ``key`` on a (nested) config dataclass, converting ``value`` to the field's type."""
+    target = config
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        fields = _fields(type(target))
+        if part not in fields:
+            close = difflib.get_close_matches(key, all_keys(), n=1, cutoff=0.5)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"unknown config key {key!r}{hint} (valid keys: hecrl-train --help)")
+        kind = typing.get_type_hints(type(target))[part]
+        if i == len(parts) - 1:
+            if dataclasses.is_dataclass(kind):
+                raise ConfigError(
+                    f"{key!r} is a group of settings; set one of its keys, e.g. {key}.{_first(kind)}"
+                )
+            setattr(target, part, _convert(value, kind, key))
+        else:
+            if not dataclasses.is_dataclass(kind):
+                raise ConfigError(f"{'.'.join(parts[: i + 1])!r} is not a group of settings")
+            target = getattr(target, part)
+
+
+def _first(cls) -> str:
+    return next(iter(_fields(cls)))
+
+
+def _flatten(mapping: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in mapping.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def read_file(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    if path.suffix == ".json":
+        return _flatten(json.loads(path.read_text()))
+    if path.suffix == ".toml":
+        import tomllib
+
+        return _flatten(tomllib.loads(path.read_text()))
+    raise ConfigError(f"config file {path}: expected a .toml or .json file")
+
+
+def parse_overrides(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not key=value (for example iql.alpha=0.2)")
+        key, value = item.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+def build_config(
+    file: str | None = None, overrides: list[str] | None = None, base: dict | None = None
+) -> TrainConfig:
+    """Defaults, then the preset, then ``file``, then ``overrides`` (``key=value`` strings)."""
+    layers = [base or {}]
+    if file:
+        layers.append(read_file(file))
+    layers.append(parse_overrides(overrides or []))
+    merged: dict = {}
+    for layer in layers:
+        merged.update(layer)
+    config = TrainConfig()
+    preset = merged.get("preset")
+    if preset is not None:
+        if preset not in PRESETS:
+            close = difflib.get_close_matches(str(preset), PRESETS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"unknown preset {preset!r}{hint}; presets: {', '.join(PRESETS)}")
+        for key, value in PRESETS[preset].items():
+            set_key(config, key, value)
+    for key, value in merged.items():
+        set_key(config, key, value)
+    if config.agent not in AGENTS:
+        raise ConfigError(f"agent={config.agent!r} is not one of {AGENTS}")
+    return config
+
+
+def to_dict(config: TrainConfig) -> dict:
+    return dataclasses.asdict(config)

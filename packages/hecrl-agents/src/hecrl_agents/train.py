@@ -1,0 +1,221 @@
+"""``hecrl-train``: offline training of GCIQL / HIQL on a hecrl-data dataset.
+
+    hecrl-train [--config FILE] [key=value ...]       e.g. preset=ppp-cube-state/gciql dataset=data/ppp3
+
+The run directory (``out``) holds ``config.json``, ``checkpoints/{latest,best}.pt``, ``tensorboard/``
+and ``eval/step_<n>/`` (metrics.json and videos). Running the same command again resumes from
+``latest.pt``: networks, optimisers, the step counter and the sampler's random state, so the resumed
+run draws the same batches and makes the same updates as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from hecrl_agents.config import AGENTS, ConfigError, TrainConfig, all_keys, build_config, to_dict
+from hecrl_agents.evaluate import evaluate
+from hecrl_agents.iql import GCIQL, HIQL, IQLConfig
+from hecrl_agents.normalizer import ObsNormalizer
+from hecrl_data.dataset import Dataset
+from hecrl_data.episode_file import DatasetError
+from hecrl_data.sampler import GoalConditionedSampler, SamplerConfig
+
+AGENT_CLASSES = {"gciql": GCIQL, "hiql": HIQL}
+OBS_KEY = "observations/observation"
+
+
+def resolve_device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(
+            f"device={name!r} but CUDA is not available here (torch {torch.__version__}); use device=cpu"
+        )
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ConfigError(f"device={name!r}: expected cpu or cuda[:N]")
+    return torch.device(name)
+
+
+def build_agent(config: TrainConfig, dataset: Dataset, device: torch.device):
+    spec = dataset.keys().get(OBS_KEY)
+    if spec is None:
+        raise ConfigError(f"{dataset.root} has no {OBS_KEY!r}")
+    if np.dtype(spec["dtype"]).kind == "u":
+        raise ConfigError(
+            f"{dataset.root} holds image observations {spec['shape']}; "
+            "GCIQL/HIQL train on states or on encoded latents"
+        )
+    frames, _ = dataset.load([OBS_KEY])
+    normalizer = ObsNormalizer.from_frames(frames[OBS_KEY])
+    action_dim = dataset.keys()["actions"]["shape"][0]
+    agent = AGENT_CLASSES[config.agent](
+        tuple(spec["shape"]), action_dim, normalizer, config.iql, seed=config.seed
+    )
+    return agent.to(device)
+
+
+def load_agent(path: str | Path, device: str = "cpu"):
+    """The agent stored in a checkpoint written by ``hecrl-train``, and the checkpoint dict."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    checkpoint = torch.load(path, map_location=resolve_device(device), weights_only=False)
+    config = checkpoint["config"]
+    normalizer = ObsNormalizer(np.zeros(checkpoint["obs_shape"][-1]), np.ones(checkpoint["obs_shape"][-1]))
+    iql = IQLConfig(**config["iql"])
+    agent = AGENT_CLASSES[config["agent"]](
+        tuple(checkpoint["obs_shape"]), checkpoint["action_dim"], normalizer, iql
+    )
+    agent.load_checkpoint(checkpoint)
+    return agent.to(resolve_device(device)).eval(), checkpoint
+
+
+class Trainer:
+    """Owns one run: dataset, sampler, agent, logging, evaluation and checkpoints."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.device = resolve_device(config.device)
+        self.out = Path(config.out)
+        self.dataset = Dataset(config.dataset)
+        sampler_config = SamplerConfig(batch_size=config.batch_size, subgoal_steps=config.subgoal_steps)
+        self.sampler = GoalConditionedSampler(self.dataset, sampler_config, seed=config.seed)
+        self.agent = build_agent(config, self.dataset, self.device)
+        if config.compile:
+            for name in ("actor", "value", "critic"):
+                setattr(self.agent, name, torch.compile(getattr(self.agent, name)))
+        self.step = 0
+        self.best_success = -1.0
+        self.history: list[dict] = []
+
+    # ----- checkpoints -----
+    def checkpoint_path(self, name: str) -> Path:
+        return self.out / "checkpoints" / f"{name}.pt"
+
+    def save(self, name: str) -> None:
+        checkpoint = self.agent.checkpoint()
+        checkpoint.update(
+            config=to_dict(self.config),
+            env_id=self.dataset.env_id,
+            env_kwargs=self.dataset.env_kwargs,
+            step=self.step,
+            best_success=self.best_success,
+            sampler_rng=self.sampler.rng.bit_generator.state,
+            history=self.history,
+        )
+        path = self.checkpoint_path(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save(checkpoint, tmp)
+        tmp.replace(path)  # a crash mid-save never leaves a torn checkpoint
+
+    def try_resume(self) -> bool:
+        path = self.checkpoint_path("latest")
+        if not path.is_file():
+            return False
+        checkpoint = torch.load(path, map_location=self.device, weights_only=False)
+        free = ("steps", "eval", "device", "eval_every", "log_every", "compile")  # may change on resume
+        saved = {k: v for k, v in checkpoint["config"].items() if k not in free}
+        current = {k: v for k, v in to_dict(self.config).items() if k not in free}
+        if saved != current:
+            diff = sorted(k for k in current if saved.get(k) != current[k])
+            raise ConfigError(
+                f"{self.out} holds a run with different settings ({', '.join(diff)}); use a new out="
+            )
+        self.agent.load_checkpoint(checkpoint)
+        self.step = checkpoint["step"]
+        self.best_success = checkpoint["best_success"]
+        self.sampler.rng.bit_generator.state = checkpoint["sampler_rng"]
+        self.history = checkpoint["history"]
+        return True
+
+    # ----- the loop -----
+    def evaluate(self) -> dict:
+        cfg = self.config.eval
+        env_id = cfg.env_id or self.dataset.env_id
+        metrics = evaluate(
+            self.agent, env_id, self.dataset.env_kwargs, cfg, self.out / "eval" / f"step_{self.step}"
+        )
+        metrics["step"] = self.step
+        self.history.append(metrics)
+        return metrics
+
+    def run(self) -> dict:
+        from torch.utils.tensorboard import SummaryWriter
+
+        cfg = self.config
+        self.out.mkdir(parents=True, exist_ok=True)
+        resumed = self.try_resume()
+        (self.out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+        writer = SummaryWriter(str(self.out / "tensorboard"))
+        bar = tqdm(
+            total=cfg.steps,
+            initial=self.step,
+            desc=f"{cfg.agent} {'(resumed) ' if resumed else ''}",
+            unit="update",
+            dynamic_ncols=True,
+        )
+        started, start_step = time.perf_counter(), self.step
+        while self.step < cfg.steps:
+            metrics = self.agent.update(self.sampler.sample())
+            self.step += 1
+            bar.update(1)
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                for key, value in metrics.items():
+                    writer.add_scalar(f"train/{key}", value, self.step)
+                rate = (self.step - start_step) / (time.perf_counter() - started)
+                writer.add_scalar("train/updates_per_second", rate, self.step)
+                bar.set_postfix(v=f"{metrics['value/mean']:.2f}", actor=f"{metrics['actor/loss']:.3f}")
+            if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
+                result = self.evaluate()
+                for key, value in result.items():
+                    writer.add_scalar(f"eval/{key}", value, self.step)
+                bar.write(
+                    f"step {self.step}: success {result['success']:.2f}, "
+                    f"success fraction {result['success_fraction']:.2f}"
+                )
+                if result["success"] > self.best_success:
+                    self.best_success = result["success"]
+                    self.save("best")
+                self.save("latest")
+        bar.close()
+        writer.close()
+        return self.history[-1] if self.history else {}
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="keys: " + ", ".join(all_keys()) + f"\nagents: {', '.join(AGENTS)}",
+    )
+    parser.add_argument("--config", default=None, help="a .toml or .json file of config keys")
+    parser.add_argument(
+        "overrides", nargs="*", help="key=value, e.g. preset=smoke/gciql dataset=DIR iql.alpha=0.2"
+    )
+    args = parser.parse_args(argv)
+    try:
+        config = build_config(args.config, args.overrides)
+        if not config.dataset:
+            raise ConfigError("no dataset: pass dataset=DIR (a directory made by hecrl-collect)")
+        trainer = Trainer(config)
+        final = trainer.run()
+    except (ConfigError, DatasetError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
+    print(json.dumps({"final_eval": final, "run": str(trainer.out)}, indent=2))
+    print(
+        f"checkpoints in {trainer.out / 'checkpoints'}, metrics and videos in {trainer.out / 'eval'}, "
+        f"TensorBoard logs in {trainer.out / 'tensorboard'}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,164 @@
+"""hecrl-train / hecrl-eval: configs and their errors, exact resume, evaluation, SB3 compatibility."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from hecrl_agents.config import ConfigError, build_config
+from hecrl_agents.evaluate import evaluate
+from hecrl_agents.train import Trainer, load_agent
+from hecrl_data.collect import CollectConfig, collect
+
+TINY = [
+    "iql.hidden_dim=32",
+    "iql.num_layers=2",
+    "batch_size=32",
+    "log_every=2",
+    "eval.episodes=1",
+    "eval.max_steps=6",
+    "eval.videos=1",
+]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("agents") / "ppp1"
+    return collect(
+        CollectConfig(
+            env="HECRL/PPP-Cube-1-v0", episodes=4, out=out, episode_length=30, seed=0, val_fraction=0.0
+        )
+    )
+
+
+def test_config_errors_name_the_problem():
+    with pytest.raises(ConfigError, match=r"unknown config key 'iql.alpah'; did you mean 'iql.alpha'\?"):
+        build_config(overrides=["iql.alpah=0.2"])
+    with pytest.raises(
+        ConfigError, match=r"unknown preset 'ppp-cube-state/gciq'; did you mean 'ppp-cube-state/gciql'"
+    ):
+        build_config(overrides=["preset=ppp-cube-state/gciq"])
+    with pytest.raises(ConfigError, match=r"steps='many' is not a valid int"):
+        build_config(overrides=["steps=many"])
+    with pytest.raises(ConfigError, match=r"agent='sac' is not one of"):
+        build_config(overrides=["agent=sac"])
+    config = build_config(overrides=["preset=stack-cube-state/hiql", "iql.alpha=0.3"])
+    assert config.agent == "hiql" and config.iql.alpha == 0.3 and config.steps == 3_001_000
+    if not torch.cuda.is_available():
+        from hecrl_agents.train import resolve_device
+
+        with pytest.raises(ConfigError, match=r"device='cuda' but CUDA is not available"):
+            resolve_device("cuda")
+
+
+def test_config_file(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text('agent = "hiql"\nsteps = 7\n[iql]\nalpha = 0.25\n')
+    config = build_config(str(path), ["steps=9"])
+    assert (config.agent, config.steps, config.iql.alpha) == ("hiql", 9, 0.25)
+
+
+def train(dataset, out, steps, agent="gciql", extra=()):
+    config = build_config(
+        overrides=[
+            f"dataset={dataset.root}",
+            f"out={out}",
+            f"steps={steps}",
+            f"agent={agent}",
+            f"eval_every={steps}",
+            *TINY,
+            *extra,
+        ]
+    )
+    trainer = Trainer(config)
+    trainer.run()
+    return trainer
+
+
+@pytest.mark.parametrize("agent", ["gciql", "hiql"])
+def test_resume_equals_uninterrupted(dataset, tmp_path, agent):
+    straight = train(dataset, tmp_path / "a", 6, agent)
+    train(dataset, tmp_path / "b", 3, agent)
+    resumed = train(dataset, tmp_path / "b", 6, agent)
+    assert resumed.step == 6
+    for p, q in zip(straight.agent.parameters(), resumed.agent.parameters(), strict=True):
+        assert torch.equal(p, q)
+    assert straight.sampler.rng.bit_generator.state == resumed.sampler.rng.bit_generator.state
+    run = tmp_path / "b"
+    assert (run / "checkpoints" / "latest.pt").is_file() and (run / "checkpoints" / "best.pt").is_file()
+    metrics = json.loads((run / "eval" / "step_6" / "metrics.json").read_text())
+    assert set(metrics["mean"]) >= {"success", "success_fraction", "return", "interaction_rate"}
+    assert (run / "eval" / "step_6" / "episode_000.mp4").stat().st_size > 1000
+    assert list((run / "tensorboard").iterdir())
+
+
+def test_checkpoint_loads_with_identical_actions(dataset, tmp_path):
+    trainer = train(dataset, tmp_path / "c", 3)
+    agent, checkpoint = load_agent(tmp_path / "c" / "checkpoints" / "latest.pt")
+    assert checkpoint["env_id"] == "hecrl_envs:HECRL/PPP-Cube-1-v0" and checkpoint["step"] == 3
+    obs = dataset.episode(0)["observations/observation"][:5]
+    np.testing.assert_array_equal(agent.act(obs, obs[::-1]), trainer.agent.act(obs, obs[::-1]))
+    with pytest.raises(ConfigError, match=r"holds a run with different settings \(agent\)"):
+        train(dataset, tmp_path / "c", 4, agent="hiql")
+
+
+def test_eval_on_an_env_with_another_observation_shape_fails_clearly(dataset, tmp_path):
+    trainer = train(dataset, tmp_path / "d", 2)
+    from hecrl_agents.config import EvalConfig
+
+    with pytest.raises(
+        ValueError, match=r"observations of shape \(3, 13\); this agent was built for \(2, 13\)"
+    ):
+        evaluate(
+            trainer.agent, "hecrl_envs:HECRL/PPP-Cube-2-v0", {"obs_type": "state"}, EvalConfig(episodes=1)
+        )
+
+
+def test_hecrl_eval_cli(dataset, tmp_path):
+    train(dataset, tmp_path / "e", 2)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hecrl_agents.evaluate",
+            "--checkpoint",
+            str(tmp_path / "e/checkpoints/latest.pt"),
+            "episodes=2",
+            "max_steps=5",
+            "videos=0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert json.loads((tmp_path / "e/eval/latest/metrics.json").read_text())["mean"]["episodes"] == 2
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hecrl_agents.evaluate",
+            "--checkpoint",
+            str(tmp_path / "e/checkpoints/latest.pt"),
+            "episode=2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode == 2 and "did you mean" in bad.stderr
+
+
+def test_stable_baselines3_evaluate_policy(dataset, tmp_path):
+    sb3 = pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    trainer = train(dataset, tmp_path / "f", 2)
+    env = gym.make("hecrl_envs:HECRL/PPP-Cube-1-v0", max_episode_steps=5)
+    mean_reward, _ = evaluate_policy(trainer.agent, env, n_eval_episodes=2, warn=False)
+    assert -5.0 <= mean_reward <= 0.0
+    assert sb3.__version__
