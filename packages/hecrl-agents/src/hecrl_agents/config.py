@@ -79,9 +79,9 @@ PRESETS: dict[str, dict] = {
     # A short CPU run for the README and smoke tests (not a paper setting).
     "smoke/gciql": {
         "agent": "gciql",
-        "steps": 2_000,
+        "steps": 1_000,
         "batch_size": 256,
-        "eval_every": 1_000,
+        "eval_every": 500,
         "log_every": 100,
         "eval.episodes": 2,
         "eval.max_steps": 200,

@@ -1,0 +1,131 @@
+"""Gradient updates per second of GCIQL and HIQL (4 x 512 MLPs, batch 512, PPP-Cube-3 state shapes).
+
+Measured in one run on the same machine: float32 and bfloat16 (autocast) matmul precision, each with
+and without ``torch.compile``. Batches are random arrays of the shapes a PPP-Cube-3 state batch has
+(observations (512, 4, 13), actions (512, 5)): an update's cost does not depend on the values. For
+scale, the issue quotes the paper's reference code at about 88 ms per flat-state GCIQL update (eager,
+float32) on this CPU; our own float32 eager update is measured here as the in-run baseline.
+
+    uv run python benchmarks/bench_agents.py            # appends to docs/benchmarks.md
+    uv run python benchmarks/bench_agents.py --quick    # fewer updates, no compile, prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hecrl_agents.iql import GCIQL, HIQL, IQLConfig
+from hecrl_agents.normalizer import ObsNormalizer
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
+SHAPE, ACTIONS, BATCH = (4, 13), 5, 512
+
+
+def batch(rng: np.random.Generator) -> dict:
+    def obs():
+        return rng.normal(size=(BATCH, *SHAPE)).astype(np.float32)
+
+    return {
+        "observations": obs(),
+        "next_observations": obs(),
+        "value_goals": obs(),
+        "policy_goals": obs(),
+        "subgoals": obs(),
+        "actions": rng.uniform(-1, 1, (BATCH, ACTIONS)).astype(np.float32),
+        "rewards": -(rng.uniform(size=BATCH) < 0.9).astype(np.float32),
+        "masks": np.ones(BATCH, np.float32),
+    }
+
+
+def make(cls, precision: str, compiled: bool):
+    agent = cls(
+        SHAPE, ACTIONS, ObsNormalizer(np.zeros(SHAPE[-1]), np.ones(SHAPE[-1])), IQLConfig(precision=precision)
+    )
+    if compiled:
+        for name in ("actor", "value", "critic", "target_critic") + (("goal_actor",) if cls is HIQL else ()):
+            setattr(agent, name, torch.compile(getattr(agent, name)))
+    return agent
+
+
+def time_updates(agent, batches: list[dict], warmup: int) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    for b in batches[:warmup]:
+        agent.update(b)
+    warm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for b in batches[warmup:]:
+        agent.update(b)
+    return (time.perf_counter() - t0) / (len(batches) - warmup), warm
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--updates", type=int, default=40, help="timed updates per setting")
+    parser.add_argument("--quick", action="store_true", help="10 updates, eager only, print only")
+    args = parser.parse_args()
+    n = 10 if args.quick else args.updates
+    rng = np.random.default_rng(0)
+    batches = [batch(rng) for _ in range(8)]
+    settings = [(c, p, False) for c in (GCIQL, HIQL) for p in ("float32", "bfloat16")]
+    if not args.quick:
+        settings += [(c, "bfloat16", True) for c in (GCIQL, HIQL)] + [(GCIQL, "float32", True)]
+    results = {}
+    for cls, precision, compiled in settings:
+        agent = make(cls, precision, compiled)
+        work = [batches[i % len(batches)] for i in range(n + (3 if compiled else 2))]
+        seconds, warm = time_updates(agent, work, warmup=3 if compiled else 2)
+        results[(cls.__name__, precision, compiled)] = (seconds, warm)
+        label = f"{cls.__name__:6s} {precision:9s} compile={compiled!s:5s}"
+        print(f"{label} {seconds * 1e3:7.1f} ms/update (warm-up {warm:.1f} s)")
+    rows = [
+        "| agent | precision | torch.compile | ms / update | updates / s | vs our float32 eager "
+        "| vs reference 88 ms |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (name, precision, compiled), (seconds, _) in results.items():
+        base = results[(name, "float32", False)][0]
+        rows.append(
+            f"| {name} | {precision} | {'yes' if compiled else 'no'} | {seconds * 1e3:.1f} | "
+            f"{1 / seconds:.1f} | {base / seconds:.2f}x | {0.088 / seconds:.2f}x |"
+        )
+    git = subprocess.run(
+        ["git", "describe", "--always", "--dirty"], capture_output=True, text=True
+    ).stdout.strip()
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        platform.processor(),
+    )
+    header = (
+        f"## `bench_agents.py`, {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z}\n\n"
+        f"- batch {BATCH}, observations {SHAPE}, 4 x 512 MLPs; {n} timed updates per row\n"
+        f"- nproc {os.cpu_count()}, CPU {cpu}, torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads), "
+        f"python {platform.python_version()}, code git {git}\n"
+        "- the reference figure (88 ms, eager float32 GCIQL on this CPU) is quoted by the issue, "
+        "not measured here\n"
+    )
+    table = header + "\n" + "\n".join(rows) + "\n"
+    print(table)
+    if not args.quick:
+        with DOCS.open("a") as f:
+            f.write("\n" + table)
+        print(f"appended to {DOCS}")
+
+
+if __name__ == "__main__":
+    main()
