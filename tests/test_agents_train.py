@@ -54,6 +54,31 @@ def test_config_errors_name_the_problem():
             resolve_device("cuda")
 
 
+def test_train_cli_errors():
+    unknown = subprocess.run(
+        [sys.executable, "-m", "hecrl_agents.train", "dataset=x", "iql.alpah=1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert unknown.returncode == 2 and "did you mean 'iql.alpha'" in unknown.stderr
+    missing = subprocess.run(
+        [sys.executable, "-m", "hecrl_agents.train", "dataset=/nonexistent/data"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert missing.returncode == 2 and "/nonexistent/data does not exist" in missing.stderr
+    if not torch.cuda.is_available():
+        cuda = subprocess.run(
+            [sys.executable, "-m", "hecrl_agents.train", "dataset=x", "--device", "cuda"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert cuda.returncode == 2 and "CUDA is not available" in cuda.stderr
+
+
 def test_config_file(tmp_path):
     path = tmp_path / "run.toml"
     path.write_text('agent = "hiql"\nsteps = 7\n[iql]\nalpha = 0.25\n')

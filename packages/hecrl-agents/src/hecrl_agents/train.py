@@ -197,12 +197,14 @@ def main(argv: list[str] | None = None) -> None:
         epilog="keys: " + ", ".join(all_keys()) + f"\nagents: {', '.join(AGENTS)}",
     )
     parser.add_argument("--config", default=None, help="a .toml or .json file of config keys")
+    parser.add_argument("--device", default=None, help="cpu or cuda (the same as the key device=...)")
     parser.add_argument(
         "overrides", nargs="*", help="key=value, e.g. preset=smoke/gciql dataset=DIR iql.alpha=0.2"
     )
     args = parser.parse_args(argv)
     try:
-        config = build_config(args.config, args.overrides)
+        overrides = args.overrides + ([f"device={args.device}"] if args.device else [])
+        config = build_config(args.config, overrides)
         if not config.dataset:
             raise ConfigError("no dataset: pass dataset=DIR (a directory made by hecrl-collect)")
         trainer = Trainer(config)
