@@ -13,20 +13,15 @@ float32) on this CPU; our own float32 eager update is measured here as the in-ru
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
-import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from report import append_section, machine_info  # benchmarks/report.py
 
 from hecrl_agents.iql import GCIQL, HIQL, IQLConfig
 from hecrl_agents.normalizer import ObsNormalizer
 
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
 SHAPE, ACTIONS, BATCH = (4, 13), 5, 512
 
 
@@ -99,32 +94,16 @@ def main() -> None:
             f"| {name} | {precision} | {'yes' if compiled else 'no'} | {seconds * 1e3:.1f} | "
             f"{1 / seconds:.1f} | {base / seconds:.2f}x | {0.088 / seconds:.2f}x |"
         )
-    git = subprocess.run(
-        ["git", "describe", "--always", "--dirty"], capture_output=True, text=True
-    ).stdout.strip()
-    cpu = next(
-        (
-            line.split(":", 1)[1].strip()
-            for line in Path("/proc/cpuinfo").read_text().splitlines()
-            if line.startswith("model name")
-        ),
-        platform.processor(),
-    )
-    header = (
-        f"## `bench_agents.py`, {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z}\n\n"
-        f"- batch {BATCH}, observations {SHAPE}, 4 x 512 MLPs; {n} timed updates per row\n"
-        f"- nproc {os.cpu_count()}, CPU {cpu}, torch {torch.__version__} "
-        f"({torch.get_num_threads()} threads), "
-        f"python {platform.python_version()}, code git {git}\n"
-        "- the reference figure (88 ms, eager float32 GCIQL on this CPU) is quoted by the issue, "
-        "not measured here\n"
-    )
-    table = header + "\n" + "\n".join(rows) + "\n"
+    table = "\n".join(rows)
     print(table)
     if not args.quick:
-        with DOCS.open("a") as f:
-            f.write("\n" + table)
-        print(f"appended to {DOCS}")
+        extra = (
+            f"batch {BATCH}, observations {SHAPE}, 4 x 512 MLPs; {n} timed updates per row; "
+            f"{torch.get_num_threads()} torch threads",
+            "the reference figure (88 ms, eager float32 GCIQL on this CPU) is quoted by the issue, "
+            "not measured here",
+        )
+        append_section("bench_agents.py", machine_info(("torch", "numpy")), table, extra)
 
 
 if __name__ == "__main__":

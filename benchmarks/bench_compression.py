@@ -19,21 +19,16 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"  # before anything imports mujoco
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
 import lzma  # noqa: E402
-import platform  # noqa: E402
-import subprocess  # noqa: E402
 import time  # noqa: E402
 import zlib  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import zstandard  # noqa: E402
+from report import append_section, machine_info  # noqa: E402  (benchmarks/report.py)
 
 import hecrl_envs  # noqa: E402, F401
-
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
 
 
 def frames(count: int, seed: int = 0) -> np.ndarray:
@@ -84,20 +79,14 @@ def main() -> None:
         rows.append(
             f"| {name} | {size / n:,.0f} | {x.nbytes / size:.1f} | {encode_ms:.3f} | {decode_ms:.3f} |"
         )
-    git = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True)
-    git = git.stdout.strip()
-    header = (
-        f"## `bench_compression.py`, {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z}\n\n"
-        f"- {n} frames of PPP-Cube-3 pixels, (2, 128, 128, 3) uint8 = {x[0].nbytes} raw bytes, in chunks of "
-        f"{per_chunk} frames\n- nproc {os.cpu_count()}, python {platform.python_version()}, "
-        f"zstandard {zstandard.__version__}, code git {git}\n"
-    )
-    table = header + "\n" + "\n".join(rows) + "\n"
+    table = "\n".join(rows)
     print(table)
     if not args.quick:
-        with DOCS.open("a") as f:
-            f.write("\n" + table)
-        print(f"appended to {DOCS}")
+        extra = (
+            f"{n} frames of PPP-Cube-3 pixels, (2, 128, 128, 3) uint8 = {x[0].nbytes} raw bytes, "
+            f"in chunks of {per_chunk} frames",
+        )
+        append_section("bench_compression.py", machine_info(("zstandard", "numpy")), table, extra)
 
 
 if __name__ == "__main__":

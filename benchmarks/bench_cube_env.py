@@ -37,21 +37,15 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
-import importlib.metadata  # noqa: E402
-import platform  # noqa: E402
-import shlex  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import ogbench  # noqa: E402, F401  (registers cube-triple-v0)
+from report import append_section, machine_info  # noqa: E402  (benchmarks/report.py)
 
 import hecrl_envs  # noqa: E402, F401  (registers the HECRL/ ids)
 
@@ -63,13 +57,6 @@ N_SUBSTEPS = 25
 NOTE = (
     f"Times: medians over turns of {TURN} steps; ratios: medians of per-turn ratios (the measurements take "
     "turns on the same seeds and actions)."
-)
-ROOT = Path(__file__).resolve().parents[1]
-DOC = ROOT / "docs" / "benchmarks.md"
-DOC_HEADER = (
-    "# Benchmarks\n\n"
-    "Results are appended by the scripts in `benchmarks/`; timings are compared as ratios of quantities "
-    "measured in the same run.\n"
 )
 
 # OGBench's action space is built from float64 control ranges; gymnasium warns on every make.
@@ -202,44 +189,12 @@ def status(ok: bool) -> str:
     return "PASS" if ok else "MISS"
 
 
-def machine_info() -> dict[str, str]:
-    cpuinfo = Path("/proc/cpuinfo")
-    names = (
-        [
-            line.split(":", 1)[1].strip()
-            for line in cpuinfo.read_text().splitlines()
-            if line.startswith("model name")
-        ]
-        if cpuinfo.exists()
-        else []
-    )
-    cpu = names[0] if names else platform.processor() or "unknown"
-    git = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True)
-    python = Path(sys.executable)
-    if python.is_relative_to(Path.cwd()):
-        python = python.relative_to(Path.cwd())
-    command = shlex.join([str(python), *sys.argv])
-    return {
-        "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
-        "nproc": str(os.cpu_count()),
-        "CPU": cpu,
-        "python": platform.python_version(),
-        "mujoco": mujoco.__version__,
-        "gymnasium": gym.__version__,
-        "numpy": np.__version__,
-        "ogbench": importlib.metadata.version("ogbench"),
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL", ""),
-        "code": f"git {git.stdout.strip() or 'unknown'}",
-        "command": f"`{command}` (in `{Path.cwd()}`)",
-    }
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument(
         "--steps", type=int, default=2000, help="timed env steps per measurement (default 2000)"
     )
-    parser.add_argument("--no-append", action="store_true", help=f"only print; do not append to {DOC.name}")
+    parser.add_argument("--no-append", action="store_true", help="only print, do not append")
     parser.add_argument(
         "--quick", action="store_true", help="short smoke run (200 steps); implies --no-append"
     )
@@ -342,20 +297,9 @@ def main() -> None:
 
     if args.no_append or args.quick:
         return
-    info = machine_info()
-    section = (
-        f"\n## `bench_cube_env.py`, {info['date']}\n\n"
-        + "\n".join(f"- {key}: {value}" for key, value in info.items() if key != "date")
-        + f"\n- steps per measurement: {steps}; reset every {RESET_EVERY}; run time {elapsed:.0f} s\n\n"
-        + table
-        + f"\n\n{NOTE}\n"
-    )
-    DOC.parent.mkdir(parents=True, exist_ok=True)
-    if not DOC.exists():
-        DOC.write_text(DOC_HEADER)
-    with DOC.open("a") as f:
-        f.write(section)
-    print(f"Appended to {DOC.relative_to(ROOT)}")
+    info = machine_info(("mujoco", "gymnasium", "numpy", "ogbench"))
+    extra = (f"steps per measurement: {steps}; reset every {RESET_EVERY}; run time {elapsed:.0f} s",)
+    append_section("bench_cube_env.py", info, f"{table}\n\n{NOTE}", extra)
 
 
 if __name__ == "__main__":

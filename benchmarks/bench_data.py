@@ -45,24 +45,18 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
-import importlib.metadata  # noqa: E402
 import json  # noqa: E402
 import multiprocessing  # noqa: E402
-import platform  # noqa: E402
 import resource  # noqa: E402
-import shlex  # noqa: E402
 import shutil  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from report import append_section, machine_info  # noqa: E402  (benchmarks/report.py)
 
 import hecrl_envs  # noqa: E402, F401  (registers the HECRL/ ids)
 from hecrl_data.collect import CollectConfig, collect  # noqa: E402
@@ -76,13 +70,6 @@ TARGET = 0.9
 STATE_BATCH = 512
 PIXEL_BATCH = 256
 TURN = 50  # sampler batches per turn (sampler and baseline take turns)
-ROOT = Path(__file__).resolve().parents[1]
-DOC = ROOT / "docs" / "benchmarks.md"
-DOC_HEADER = (
-    "# Benchmarks\n\n"
-    "Results are appended by the scripts in `benchmarks/`; timings are compared as ratios of quantities "
-    "measured in the same run.\n"
-)
 
 
 @dataclass
@@ -372,44 +359,6 @@ def pixel_streams(path: str, seconds: float) -> dict:
 
 
 # ----- report -----
-def machine_info() -> dict[str, str]:
-    cpuinfo = Path("/proc/cpuinfo")
-    names = (
-        [
-            line.split(":", 1)[1].strip()
-            for line in cpuinfo.read_text().splitlines()
-            if line.startswith("model name")
-        ]
-        if cpuinfo.exists()
-        else []
-    )
-    cpu = names[0] if names else platform.processor() or "unknown"
-    git = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True, cwd=ROOT)
-    python = Path(sys.executable)
-    if python.is_relative_to(Path.cwd()):
-        python = python.relative_to(Path.cwd())
-    command = shlex.join([str(python), *sys.argv])
-    versions = {}
-    for name in ("hecrl-data", "zstandard"):
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = "?"
-    return {
-        "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
-        "nproc": str(os.cpu_count()),
-        "CPU": cpu,
-        "python": platform.python_version(),
-        "mujoco": mujoco.__version__,
-        "gymnasium": gym.__version__,
-        "numpy": np.__version__,
-        **versions,
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL", ""),
-        "code": f"git {git.stdout.strip() or 'unknown'}",
-        "command": f"`{command}` (in `{Path.cwd()}`)",
-    }
-
-
 def status(ok: bool) -> str:
     return "PASS" if ok else "MISS"
 
@@ -474,7 +423,7 @@ def diagnostics_rows(results: dict[str, dict]) -> list[tuple[str, str, str, str]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    parser.add_argument("--no-append", action="store_true", help=f"only print; do not append to {DOC.name}")
+    parser.add_argument("--no-append", action="store_true", help="only print, do not append")
     parser.add_argument("--quick", action="store_true", help="short smoke run; implies --no-append")
     parser.add_argument("--keep", action="store_true", help="keep the temporary datasets (prints where)")
     args = parser.parse_args()
@@ -594,22 +543,9 @@ def main() -> None:
 
     if args.no_append or args.quick:
         return
-    info = machine_info()
-    section = (
-        f"\n## `bench_data.py`, {info['date']}\n\n"
-        + "\n".join(f"- {key}: {value}" for key, value in info.items() if key != "date")
-        + f"\n- run time {elapsed:.0f} s\n\n"
-        + collection
-        + "\n\n"
-        + table
-        + f"\n\n{note}\n"
-    )
-    DOC.parent.mkdir(parents=True, exist_ok=True)
-    if not DOC.exists():
-        DOC.write_text(DOC_HEADER)
-    with DOC.open("a") as f:
-        f.write(section)
-    print(f"Appended to {DOC.relative_to(ROOT)}")
+    info = machine_info(("mujoco", "gymnasium", "numpy", "hecrl-data", "zstandard"))
+    body = f"{collection}\n\n{table}\n\n{note}"
+    append_section("bench_data.py", info, body, (f"run time {elapsed:.0f} s",))
 
 
 if __name__ == "__main__":
