@@ -63,4 +63,4 @@ def append_section(script: str, info: dict[str, str], body: str, extra_lines: tu
         DOC.write_text(DOC_HEADER)
     with DOC.open("a") as f:
         f.write(section)
-    print(f"Appended to {DOC.relative_to(ROOT)}")
+    print(f"Appended to {DOC}")
