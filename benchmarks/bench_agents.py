@@ -21,6 +21,7 @@ from report import append_section, machine_info  # benchmarks/report.py
 
 from hecrl_agents.iql import GCIQL, HIQL, IQLConfig
 from hecrl_agents.normalizer import ObsNormalizer
+from hecrl_agents.train import compile_networks
 
 SHAPE, ACTIONS, BATCH = (4, 13), 5, 512
 
@@ -46,8 +47,7 @@ def make(cls, precision: str, compiled: bool):
         SHAPE, ACTIONS, ObsNormalizer(np.zeros(SHAPE[-1]), np.ones(SHAPE[-1])), IQLConfig(precision=precision)
     )
     if compiled:
-        for name in ("actor", "value", "critic", "target_critic") + (("goal_actor",) if cls is HIQL else ()):
-            setattr(agent, name, torch.compile(getattr(agent, name)))
+        compile_networks(agent)
     return agent
 
 

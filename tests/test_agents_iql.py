@@ -68,6 +68,26 @@ def test_hiql_subgoal_schedule():
     assert len(calls) == 2  # at t = 0 and t = 3; from t = 6 on the goal itself
 
 
+def test_hiql_subgoal_schedule_is_per_env():
+    agent = make(HIQL, subgoal_steps=3, num_subgoals=2)
+    obs = np.random.default_rng(2).normal(size=(2, 3, 5)).astype(np.float32)
+    seen = []
+    original = agent.goal_actor.forward
+    agent.goal_actor.forward = lambda s, g: seen.append(len(s)) or original(s, g)
+    agent.reset_episode()
+    for t in range(8):
+        if t == 4:
+            agent.reset_episode(rows=[1])  # env 1 restarts; env 0 carries on
+        agent.act(obs, obs)
+    assert agent._t.tolist() == [8, 4]
+    assert len(seen) == 4  # t = 0, 3 (both envs); env 1 again at its t = 0 and 3 (global 4 and 7)
+    batch = {"observation": obs, "goal": obs}
+    agent.predict(batch, episode_start=np.array([False, True]))
+    assert agent._t.tolist() == [9, 1]
+    agent.act(obs[:1], obs[:1])  # a different number of envs starts every env afresh
+    assert agent._t.tolist() == [1]
+
+
 def chain_dataset(n=12, episodes=60, seed=0):
     """A 1-D chain: state k in 0..n-1 as a one-hot row; actions -1, 0, +1 move (or stay)."""
     rng = np.random.default_rng(seed)
@@ -155,3 +175,13 @@ def test_hecrl_agents_never_imports_hecrl_envs():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "False"
+
+
+def test_compiled_networks_keep_checkpoint_keys():
+    from hecrl_agents.train import compile_networks
+
+    agent = make(GCIQL)
+    keys = list(agent.state_dict())
+    compile_networks(agent)  # wraps forwards only; nothing runs, so nothing compiles here
+    assert list(agent.state_dict()) == keys
+    make(GCIQL, seed=3).load_checkpoint(agent.checkpoint())

@@ -240,3 +240,13 @@ def test_cli_help_and_kwargs(tmp_path):
     assert ds.metadata["env_kwargs"]["identity"] == "random_slot"
     assert ds.metadata["collector"]["settings"]["p_random_action"] == 0.5
     assert ds.episode(0)["observations/observation"].shape == (6, 2, 15)
+
+
+def test_resume_repairs_metadata_keys(state_dataset, tmp_path):
+    ds = copy_dataset(state_dataset.root, tmp_path / "nokeys")
+    meta = json.loads((ds.root / "metadata.json").read_text())
+    meta["keys"] = {}  # as if killed after the first episode file but before the metadata update
+    (ds.root / "metadata.json").write_text(json.dumps(meta))
+    assert "lists no keys" in Dataset(ds.root).validate()[0]
+    repaired = collect(small_config(ds.root, resume=True))
+    assert repaired.keys() == state_dataset.keys() and repaired.validate() == []

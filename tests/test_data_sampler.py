@@ -154,3 +154,35 @@ def test_frame_stream_yields_dataset_frames(pixel_dataset):
     flat = everything.reshape(len(everything), -1)
     for frame in frames:
         assert (flat == frame.reshape(-1)).all(axis=1).any()
+
+
+def test_reader_thread_failures_reach_the_caller(pixel_dataset, tmp_path, monkeypatch):
+    import shutil
+    import time
+
+    from hecrl_data.dataset import Dataset
+
+    shutil.copytree(pixel_dataset.root, tmp_path / "copy")
+    ds = Dataset(tmp_path / "copy")
+    sampler = GoalConditionedSampler(ds, SamplerConfig(batch_size=4, pool_episodes=2), seed=0)
+    stream = iter(FrameStream(ds, batch_size=4, buffer_frames=8, seed=0))
+    next(stream)
+    for index in ds.episodes():
+        if index not in sampler.pool.snapshot():
+            (ds.root / "episodes" / f"train-{index:06d}.zip").unlink()
+    with pytest.raises(DatasetError, match="reader thread failed"):
+        for _ in range(200):
+            sampler.sample()
+            time.sleep(0.01)
+    sampler.close()
+
+    from hecrl_data.episode_file import EpisodeFile
+
+    def broken(*args, **kwargs):
+        raise DatasetError("disk gone")
+
+    # The stream's thread reads through files it already opened: break the read itself.
+    monkeypatch.setattr(EpisodeFile, "read", broken)
+    with pytest.raises(DatasetError, match="reader thread failed: disk gone"):
+        for _ in range(500):
+            next(stream)

@@ -221,10 +221,14 @@ class GCIQL(nn.Module):
         return {}
 
     # ----- acting -----
-    def reset_episode(self) -> None:
-        """Forget per-episode state (HIQL's subgoal schedule); call at every env reset."""
-        self._t = 0
-        self._subgoal = None
+    def reset_episode(self, rows=None) -> None:
+        """Forget per-episode state (HIQL's subgoal schedule) of every env, or of the batch ``rows`` that
+        just reset; call it at every env reset."""
+        if rows is None or getattr(self, "_t", None) is None:
+            self._t = None  # per env of the batch: steps since reset; sized on the next act()
+            self._subgoal = None
+        else:
+            self._t[np.asarray(rows)] = 0
 
     @torch.no_grad()
     def act(self, observation, goal) -> np.ndarray:
@@ -246,7 +250,7 @@ class GCIQL(nn.Module):
         obs, goal = np.asarray(observation["observation"]), np.asarray(observation["goal"])
         single = obs.shape == self.obs_shape
         if episode_start is not None and np.any(episode_start):
-            self.reset_episode()
+            self.reset_episode(np.flatnonzero(np.atleast_1d(episode_start)))
         actions = self.act(obs[None] if single else obs, goal[None] if single else goal)
         return (actions[0] if single else actions), None
 
@@ -310,10 +314,16 @@ class HIQL(GCIQL):
         """Actions toward the current subgoal: a new one every ``subgoal_steps`` steps, then the goal."""
         cfg = self.config
         s, g = self.prepare(observation), self.prepare(goal)
+        if self._t is None or len(self._t) != len(s):  # a new batch of envs: every one starts afresh
+            self._t = np.zeros(len(s), dtype=np.int64)
+            self._subgoal = g.clone()
         with self.autocast():
-            if self._t >= cfg.subgoal_steps * cfg.num_subgoals:
-                self._subgoal = g
-            elif self._t % cfg.subgoal_steps == 0 or self._subgoal is None:
-                self._subgoal = self.goal_actor(s, g).float()
+            finished = self._t >= cfg.subgoal_steps * cfg.num_subgoals
+            refresh = torch.as_tensor((self._t % cfg.subgoal_steps == 0) & ~finished, device=s.device)
+            done = torch.as_tensor(finished, device=s.device)
+            if bool(refresh.any()):
+                proposal = self.goal_actor(s, g).float()
+                self._subgoal = torch.where(refresh[:, None], proposal, self._subgoal)
+            self._subgoal = torch.where(done[:, None], g, self._subgoal)  # after num_subgoals: the goal
             self._t += 1
             return self.actor(s, self._subgoal).float().cpu().numpy()

@@ -75,6 +75,13 @@ def load_agent(path: str | Path, device: str = "cpu"):
     return agent.to(resolve_device(device)).eval(), checkpoint
 
 
+def compile_networks(agent) -> None:
+    """torch.compile every MLP's forward in place (module names, hence checkpoint keys, are unchanged)."""
+    for module in agent.modules():
+        if isinstance(module, torch.nn.Sequential):
+            module.forward = torch.compile(module.forward)
+
+
 class Trainer:
     """Owns one run: dataset, sampler, agent, logging, evaluation and checkpoints."""
 
@@ -87,8 +94,7 @@ class Trainer:
         self.sampler = GoalConditionedSampler(self.dataset, sampler_config, seed=config.seed)
         self.agent = build_agent(config, self.dataset, self.device)
         if config.compile:
-            for name in ("actor", "value", "critic"):
-                setattr(self.agent, name, torch.compile(getattr(self.agent, name)))
+            compile_networks(self.agent)
         self.step = 0
         self.best_success = -1.0
         self.history: list[dict] = []

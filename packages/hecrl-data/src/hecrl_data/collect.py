@@ -211,6 +211,15 @@ def collect(config: CollectConfig) -> Dataset:
     write_metadata(root, metadata)
 
     present = Dataset(root)
+    if not metadata.get("keys"):  # a run killed between its first episode file and the metadata update
+        for split in SPLITS:
+            if present.episodes(split):
+                with present.open_episode(present.episodes(split)[0], split) as ep:
+                    metadata["keys"] = {
+                        k: {"shape": v["shape"][1:], "dtype": v["dtype"]} for k, v in ep.index.items()
+                    }
+                write_metadata(root, metadata)
+                break
     todo = [(s, i) for s in SPLITS for i in range(requested[s]) if i not in set(present.episodes(s))]
     transitions = {s: sum(present.episode_length(i, s) for i in present.episodes(s)) for s in SPLITS}
     bar = tqdm(total=steps * len(todo), unit="transition", unit_scale=True, desc=f"collecting {config.env}")

@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 from hecrl_data.envs import make_env
-from hecrl_data.episode_file import FORMAT_VERSION, DatasetError, EpisodeFile
+from hecrl_data.episode_file import FORMAT_VERSION, DatasetError, EpisodeFile, fsync_directory
 
 METADATA_FILE = "metadata.json"
 EPISODE_DIR = "episodes"
@@ -44,6 +44,7 @@ def write_metadata(root: Path, metadata: dict) -> None:
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    fsync_directory(path.parent)
 
 
 class Dataset:
@@ -176,6 +177,11 @@ class Dataset:
         Missing episodes (an interrupted collection) are not problems: see ``missing``.
         """
         problems = []
+        if not self.keys() and any(self._present.values()):
+            problems.append(
+                f"{self.root / METADATA_FILE}: lists no keys although episodes exist "
+                "(`hecrl-collect ... --resume` repairs it)"
+            )
         for split in SPLITS:
             for index in self._present[split]:
                 try:

@@ -65,7 +65,17 @@ def write_episode(path: Path, arrays: dict[str, np.ndarray]) -> int:
     with open(tmp, "rb+") as f:  # the bytes must be on disk before the rename makes the episode visible
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    fsync_directory(path.parent)
     return path.stat().st_size
+
+
+def fsync_directory(folder: Path) -> None:
+    """Make a rename inside ``folder`` durable (a power loss could otherwise undo it)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _is_constant(array: np.ndarray) -> bool:

@@ -144,6 +144,9 @@ def from_minari(dataset_id: str, out: Path) -> Dataset:
         write_episode(episode_path(out, split, indices[k] if indices else k), arrays)
         keys = {key: {"shape": list(v.shape[1:]), "dtype": v.dtype.str} for key, v in arrays.items()}
         transitions += len(arrays["actions"])
+    # Only this split came through Minari: describe it, and nothing the export did not carry.
     metadata.update(keys=keys, transitions={split: transitions}, episodes={split: source.total_episodes})
+    if indices:
+        metadata["episodes"] = {split: max(indices) + 1}  # sparse indices: the gaps show as missing
     write_metadata(out, metadata)
     return Dataset(out)

@@ -37,6 +37,7 @@ class EpisodePool:
         self._order = list(self._pool)
         self._wake = threading.Semaphore(0)
         self._stop = threading.Event()
+        self._error: BaseException | None = None
         self._thread = None
         if self.size < len(self.all):
             self._thread = threading.Thread(target=self._refresh_forever, daemon=True)
@@ -47,6 +48,12 @@ class EpisodePool:
             return ep.read(self.key)
 
     def _refresh_forever(self) -> None:
+        try:
+            self._refresh_loop()
+        except BaseException as error:  # handed to the sampling thread by snapshot()
+            self._error = error
+
+    def _refresh_loop(self) -> None:
         while not self._stop.is_set():
             if not self._wake.acquire(timeout=0.5):
                 continue
@@ -62,6 +69,8 @@ class EpisodePool:
 
     def snapshot(self) -> dict[int, np.ndarray]:
         """The pool as it is now: episode index -> frames (T + 1, ...). Later swaps do not change it."""
+        if self._error is not None:
+            raise DatasetError(f"the episode pool's reader thread failed: {self._error}") from self._error
         return self._pool
 
     def batch_done(self) -> None:
@@ -93,6 +102,7 @@ class FrameStream:
         self.buffer_frames = buffer_frames
         self._queue: queue.Queue = queue.Queue(maxsize=64)
         self._stop = threading.Event()
+        self._error: BaseException | None = None
         self._thread = threading.Thread(
             target=self._produce, args=(int(self.rng.integers(2**63)),), daemon=True
         )
@@ -103,6 +113,24 @@ class FrameStream:
             return [tuple(c) for c in ep._entry(self.key)["chunks"]]
 
     def _produce(self, seed: int) -> None:
+        try:
+            self._produce_loop(seed)
+        except BaseException as error:  # handed to the consumer by __iter__
+            self._error = error
+
+    def _next_chunk(self) -> np.ndarray:
+        while True:
+            try:
+                return self._queue.get(timeout=0.5)
+            except queue.Empty:
+                if self._error is not None:
+                    raise DatasetError(
+                        f"the frame stream's reader thread failed: {self._error}"
+                    ) from self._error
+                if not self._thread.is_alive():
+                    raise DatasetError("the frame stream's reader thread stopped") from None
+
+    def _produce_loop(self, seed: int) -> None:
         rng = np.random.default_rng(seed)
         open_files: dict[int, object] = {}
         while not self._stop.is_set():
@@ -130,7 +158,7 @@ class FrameStream:
         filled = 0
         while True:
             # Take in what the reader thread has decoded (at least one chunk per batch).
-            incoming = [self._queue.get()]
+            incoming = [self._next_chunk()]
             while True:
                 try:
                     incoming.append(self._queue.get_nowait())

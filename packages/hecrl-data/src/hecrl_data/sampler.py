@@ -16,7 +16,9 @@ and then i uniformly among its T transitions, plus goals drawn from frames of th
   the paper) unless ``done_on_success``.
 
 State data are held in RAM. Pixel observations are read from disk: the sampler keeps a pool of
-decompressed episodes that a background thread keeps refreshing (see ``EpisodePool``).
+decompressed episodes that a background thread keeps refreshing (see ``EpisodePool``). Which episodes
+are in the pool when depends on that thread's timing, so disk-backed batches are not reproducible from
+the seed alone (in-RAM batches are).
 """
 
 from __future__ import annotations
@@ -204,6 +206,11 @@ class GoalConditionedSampler:
         if self.pool is not None:
             self.pool.batch_done()
         return batch
+
+    def close(self) -> None:
+        """Stop the pool's reader thread (disk-backed observations only)."""
+        if self.pool is not None:
+            self.pool.close()
 
     def sample_torch(self, batch_size: int | None = None, device: str = "cpu") -> dict:
         """``sample`` as torch tensors on ``device`` (pinned memory when the device is CUDA)."""
