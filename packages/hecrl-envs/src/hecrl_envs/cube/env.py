@@ -189,20 +189,19 @@ class CubeEnv(UR5eEnv):
     # ----- success and reward -----
     def cube_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         """(..., n) bool: each cube within 0.04 m of its goal."""
-        diff = np.asarray(achieved_goal).reshape(*np.shape(achieved_goal)[:-1], -1, 3) - np.asarray(
-            desired_goal
-        ).reshape(*np.shape(desired_goal)[:-1], -1, 3)
-        return np.linalg.norm(diff, axis=-1) <= layout.SUCCESS_THRESHOLD
+        achieved, desired = np.asarray(achieved_goal), np.asarray(desired_goal)
+        diff = achieved.reshape(*achieved.shape[:-1], -1, 3) - desired.reshape(*desired.shape[:-1], -1, 3)
+        return np.einsum("...i,...i->...", diff, diff) <= layout.SUCCESS_THRESHOLD**2
 
     def compute_reward(self, achieved_goal, desired_goal, info=None):
-        """Vectorised reward: sparse 0 if every cube is placed else -1; step -(fraction not placed).
+        """Vectorised reward: sparse 0 if every cube is placed else -1; step -(fraction not placed)."""
+        return self._reward(self.cube_success(achieved_goal, desired_goal))
 
-        The same numbers ``step`` returns (``_reward`` is its scalar fast path).
-        """
-        placed = self.cube_success(achieved_goal, desired_goal)
+    def _reward(self, placed: np.ndarray) -> np.ndarray:
+        """Reward from the (..., n) per-cube success flags (shared by step and compute_reward)."""
         if self.reward_type == "sparse":
             return np.where(placed.all(axis=-1), 0.0, -1.0)
-        return -(1.0 - placed.mean(axis=-1))
+        return placed.mean(axis=-1) - 1.0
 
     def compute_terminated(self, achieved_goal, desired_goal, info=None):
         """Vectorised like compute_reward: True where every cube is placed, if terminate_at_goal."""
@@ -219,11 +218,6 @@ class CubeEnv(UR5eEnv):
             "cubes_placed": placed,
             "was_agent_object_interaction": moved,
         }
-
-    def _reward(self, placed: np.ndarray) -> float:
-        if self.reward_type == "sparse":
-            return 0.0 if placed.all() else -1.0
-        return int(placed.sum()) / len(placed) - 1.0
 
     # ----- episode -----
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -297,7 +291,7 @@ class CubeEnv(UR5eEnv):
         mujoco.mj_forward(m, d)
         self._prev_cube_pos = self.cube_positions
         obs = self._obs()
-        info = self._info(self._cubes_placed(obs["achieved_goal"]), moved=False)
+        info = self._info(self.cube_success(obs["achieved_goal"], obs["desired_goal"]), moved=False)
         info["colors"] = [layout.PALETTE[k][0] for k in palette]
         if goal_frame is not None:
             info["goal_frame"] = goal_frame  # what render() showed at the goal, for videos
@@ -311,13 +305,9 @@ class CubeEnv(UR5eEnv):
         cube_pos = obs["achieved_goal"].reshape(-1, 3)
         moved = bool(np.any(np.linalg.norm(cube_pos - self._prev_cube_pos, axis=1) >= 1e-4))
         self._prev_cube_pos = cube_pos.copy()
-        placed = self._cubes_placed(obs["achieved_goal"])
+        placed = self.cube_success(obs["achieved_goal"], obs["desired_goal"])
         terminated = bool(self.terminate_at_goal and placed.all())
-        return obs, self._reward(placed), terminated, False, self._info(placed, moved)
-
-    def _cubes_placed(self, achieved: np.ndarray) -> np.ndarray:
-        diff = (achieved - self.goal_positions.ravel()).reshape(-1, 3)
-        return np.einsum("ij,ij->i", diff, diff) <= layout.SUCCESS_THRESHOLD**2
+        return obs, float(self._reward(placed)), terminated, False, self._info(placed, moved)
 
     # ----- scripted data collection -----
     def scripted_policy(self, rng: np.random.Generator | int | None = None, **settings):
