@@ -103,11 +103,29 @@ def train(dataset, out, steps, agent="gciql", extra=()):
     return trainer
 
 
-@pytest.mark.parametrize("agent", ["gciql", "hiql"])
+EC_TINY = [
+    "eit.embed_dim=32",
+    "eit.heads=4",
+    "eit.hidden_dim=64",
+    "sgiql.diffuser.layers=2",
+    "sgiql.diffuser.embed_dim=32",
+    "sgiql.diffuser.heads=4",
+    "sgiql.diffuser.hidden_dim=64",
+    "sgiql.num_samples=4",
+    "sgiql.subgoal_interval=2",
+    "ecd.embed_dim=32",
+    "ecd.hidden_dim=32",
+    "ecd.heads=4",
+    "ecd.layers=1",
+]
+
+
+@pytest.mark.parametrize("agent", ["gciql", "hiql", "ec-iql", "ec-sgiql", "ec-diffuser"])
 def test_resume_equals_uninterrupted(dataset, tmp_path, agent):
-    straight = train(dataset, tmp_path / "a", 6, agent)
-    train(dataset, tmp_path / "b", 3, agent)
-    resumed = train(dataset, tmp_path / "b", 6, agent)
+    extra = EC_TINY if agent.startswith("ec-") else ()
+    straight = train(dataset, tmp_path / "a", 6, agent, extra)
+    train(dataset, tmp_path / "b", 3, agent, extra)
+    resumed = train(dataset, tmp_path / "b", 6, agent, extra)
     assert resumed.step == 6
     for p, q in zip(straight.agent.parameters(), resumed.agent.parameters(), strict=True):
         assert torch.equal(p, q)
@@ -187,3 +205,43 @@ def test_stable_baselines3_evaluate_policy(dataset, tmp_path):
     mean_reward, _ = evaluate_policy(trainer.agent, env, n_eval_episodes=2, warn=False)
     assert -5.0 <= mean_reward <= 0.0
     assert sb3.__version__
+
+
+def test_hecrl_eval_subgoal_options(dataset, tmp_path, capsys):
+    from hecrl_agents.evaluate import main as eval_main
+
+    train(dataset, tmp_path / "g", 2, "ec-sgiql", EC_TINY)
+    checkpoint = str(tmp_path / "g/checkpoints/latest.pt")
+    eval_main(["--checkpoint", checkpoint, "--factoredness", "3", "sgiql.num_samples=2"])
+    report = json.loads((tmp_path / "g/eval/latest/factoredness.json").read_text())
+    assert report["factoredness"]["pairs"] == 3 and 0 <= report["factoredness"]["modified_entities"] <= 1
+    assert report["sgiql"]["num_samples"] == 2
+    eval_main(["--checkpoint", checkpoint, "--sweep", "1,2", "episodes=1", "max_steps=3", "videos=0"])
+    sweep = json.loads((tmp_path / "g/eval/latest/sweep.json").read_text())
+    assert sweep["2"]["env_id"] == "hecrl_envs:HECRL/PPP-Cube-2-v0" and sweep["2"]["num_subgoals"] == 28
+    eval_main(["--checkpoint", checkpoint, "--variant", "ec-iql", "episodes=1", "max_steps=4", "videos=1"])
+    assert (tmp_path / "g/eval/latest/episode_000.mp4").stat().st_size > 1000
+    for bad, message in [
+        (["sgiql.num_samples=0"], "num_samples must be >= 1, got 0"),
+        (["sgiql.subgoal_interval=0"], "subgoal_interval must be >= 1, got 0"),
+        (["sgiql.num_sample=3"], "did you mean 'num_samples'"),
+    ]:
+        with pytest.raises(SystemExit):
+            eval_main(["--checkpoint", checkpoint, *bad])
+        assert message in capsys.readouterr().err
+
+
+def test_modified_entities_matches_by_identity():
+    from hecrl_agents.generalisation import modified_entities
+
+    obs = np.zeros((4, 13), np.float32)
+    obs[np.arange(4), 6 + np.array([0, 3, 1, 5])] = 1.0  # agent, then cubes with colour slots 3, 1, 5
+    obs[1:, :3] = [[1, 0, 0.2], [0, 1, 0.2], [-1, 0, 0.2]]
+    subgoal = obs[[0, 3, 1, 2]].copy()  # the same entities in another order: nothing moves
+    assert modified_entities(subgoal, obs) == 0
+    subgoal[1, 0] += 0.05  # the cube of slot 5 moves 5 mm; the agent moving does not count
+    subgoal[0, :3] += 1.0
+    assert modified_entities(subgoal, obs) == 1
+    assert modified_entities(subgoal, obs, count_agent=True) == 2
+    subgoal[2, 1] += 0.03  # below the 0.04 threshold
+    assert modified_entities(subgoal, obs) == 1

@@ -15,9 +15,13 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hecrl_agents.ec_agents import SGIQLConfig
+from hecrl_agents.ec_diffuser import ECDiffuserConfig
+from hecrl_agents.eit import EITConfig
 from hecrl_agents.iql import IQLConfig
 
-AGENTS = ("gciql", "hiql")
+AGENTS = ("gciql", "hiql", "ec-iql", "ec-sgiql", "ec-diffuser")
+ENTITY_AGENTS = ("ec-iql", "ec-sgiql", "ec-diffuser")
 
 
 @dataclass
@@ -43,7 +47,7 @@ class TrainConfig:
     dataset: str = ""
     """Dataset directory (made by hecrl-collect)."""
     agent: str = "gciql"
-    """Which agent: gciql or hiql."""
+    """Which agent: gciql, hiql (flat MLPs), ec-iql, ec-sgiql (EIT; the paper's method) or ec-diffuser."""
     preset: str | None = None
     """Named hyperparameter preset (see PRESETS), applied before the file and the overrides."""
     out: str = "runs/train"
@@ -63,20 +67,85 @@ class TrainConfig:
     eval_every: int = 50_000
     """Evaluate (and save latest/best checkpoints) every this many updates, and at the end."""
     subgoal_steps: int = 50
-    """K of the subgoal targets min(i + K, t_goal) (HIQL)."""
+    """K of the subgoal targets min(i + K, t_goal) (HIQL, EC-SGIQL)."""
     iql: IQLConfig = field(default_factory=IQLConfig)
-    """Agent hyperparameters."""
+    """IQL hyperparameters (all agents but ec-diffuser)."""
+    eit: EITConfig = field(default_factory=EITConfig)
+    """Entity Interaction Transformer sizes (ec-iql, ec-sgiql)."""
+    sgiql: SGIQLConfig = field(default_factory=SGIQLConfig)
+    """EC-SGIQL: subgoal model and test-time subgoal selection (changeable in hecrl-eval)."""
+    ecd: ECDiffuserConfig = field(default_factory=ECDiffuserConfig)
+    """EC-Diffuser hyperparameters."""
     eval: EvalConfig = field(default_factory=EvalConfig)
     """Evaluation settings."""
 
 
 # The paper's hyperparameters per (environment, agent): only what differs from the defaults above.
+# Test-time subgoal selection (N, T_sg, R, num_subgoals) per environment: ../shared/spec/agents.md 5.4.
+_PPP = {"steps": 2_501_000, "iql.alpha": 0.1, "eval.episodes": 100}
+_STACK = {"steps": 3_001_000, "iql.alpha": 0.05, "eval.episodes": 200}
+_IMAGE_PPP = {
+    "steps": 2_501_000,
+    "iql.alpha": 0.2,
+    "eval.episodes": 100,
+    "eit.views": 2,
+    "eit.particle_split": True,
+    "sgiql.awr_loss": "chamfer",
+    "eval_every": 250_000,
+}
+_IMAGE_SCENE = {
+    "steps": 1_501_000,
+    "iql.alpha": 0.3,
+    "eit.particle_split": True,
+    "sgiql.awr_loss": "chamfer",
+    "sgiql.num_samples": 64,
+    "sgiql.subgoal_interval": 50,
+    "sgiql.reachability_threshold": -25.0,
+    "sgiql.num_subgoals": 16,
+    "eval_every": 250_000,
+}
+_IMAGE_TETRIS = {
+    "steps": 1_001_000,
+    "iql.alpha": 0.1,
+    "eit.particle_split": True,
+    "sgiql.awr_loss": "chamfer",
+    "sgiql.num_samples": 64,
+    "sgiql.reachability_threshold": -20.0,
+    "eval.episodes": 100,
+    "eval_every": 250_000,
+}
+_AWR = {"agent": "ec-sgiql", "sgiql.generator": "awr"}
 PRESETS: dict[str, dict] = {
-    "ppp-cube-state/gciql": {"agent": "gciql", "steps": 2_501_000, "iql.alpha": 0.1, "eval.episodes": 100},
-    "ppp-cube-state/hiql": {"agent": "hiql", "steps": 2_501_000, "iql.alpha": 0.1, "eval.episodes": 100},
-    "stack-cube-state/gciql": {"agent": "gciql", "steps": 3_001_000, "iql.alpha": 0.05, "eval.episodes": 200},
-    "stack-cube-state/hiql": {"agent": "hiql", "steps": 3_001_000, "iql.alpha": 0.2, "eval.episodes": 200},
-    # A short CPU run for the README and smoke tests (not a paper setting).
+    "ppp-cube-state/gciql": {"agent": "gciql", **_PPP},
+    "ppp-cube-state/hiql": {"agent": "hiql", **_PPP},
+    "ppp-cube-state/ec-iql": {"agent": "ec-iql", **_PPP},
+    "ppp-cube-state/ec-sgiql": {"agent": "ec-sgiql", **_PPP},
+    "ppp-cube-state/ec-sgiql-awr": {**_AWR, **_PPP},
+    "ppp-cube-state/ec-diffuser": {
+        "agent": "ec-diffuser",
+        "steps": 500_000,
+        "batch_size": 64,
+        "eval.episodes": 100,
+    },
+    "stack-cube-state/gciql": {"agent": "gciql", **_STACK},
+    "stack-cube-state/hiql": {"agent": "hiql", **_STACK, "iql.alpha": 0.2},
+    "stack-cube-state/ec-iql": {"agent": "ec-iql", **_STACK},
+    "stack-cube-state/ec-sgiql": {"agent": "ec-sgiql", **_STACK},
+    "stack-cube-state/ec-sgiql-awr": {**_AWR, **_STACK},
+    "stack-cube-state/ec-diffuser": {
+        "agent": "ec-diffuser",
+        "steps": 500_000,
+        "batch_size": 64,
+        "eval.episodes": 200,
+    },
+    # Image settings train on DLP latent datasets (entity arrays of particles).
+    "ppp-cube-image/ec-sgiql": {"agent": "ec-sgiql", **_IMAGE_PPP},
+    "ppp-cube-image/ec-sgiql-awr": {**_AWR, **_IMAGE_PPP},
+    "scene-image/ec-sgiql": {"agent": "ec-sgiql", **_IMAGE_SCENE},
+    "scene-image/ec-sgiql-awr": {**_AWR, **_IMAGE_SCENE},
+    "push-tetris-image/ec-sgiql": {"agent": "ec-sgiql", **_IMAGE_TETRIS},
+    "push-tetris-image/ec-sgiql-awr": {**_AWR, **_IMAGE_TETRIS},
+    # Short CPU runs for the README and smoke tests (not paper settings).
     "smoke/gciql": {
         "agent": "gciql",
         "steps": 1_000,
@@ -85,6 +154,18 @@ PRESETS: dict[str, dict] = {
         "log_every": 100,
         "eval.episodes": 2,
         "eval.max_steps": 200,
+        "eval.videos": 1,
+    },
+    "smoke/ec-sgiql": {
+        "agent": "ec-sgiql",
+        "steps": 300,
+        "batch_size": 128,
+        "eval_every": 300,
+        "log_every": 50,
+        "sgiql.num_samples": 32,
+        "sgiql.diffuser.layers": 4,
+        "eval.episodes": 2,
+        "eval.max_steps": 100,
         "eval.videos": 1,
     },
 }
@@ -146,7 +227,7 @@ def set_key(config, key: str, value) -> None:
     for i, part in enumerate(parts):
         fields = _fields(type(target))
         if part not in fields:
-            close = difflib.get_close_matches(key, all_keys(), n=1, cutoff=0.5)
+            close = difflib.get_close_matches(key, all_keys(type(config)), n=1, cutoff=0.5)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ConfigError(f"unknown config key {key!r}{hint} (valid keys: hecrl-train --help)")
         kind = typing.get_type_hints(type(target))[part]
@@ -228,3 +309,11 @@ def build_config(
 
 def to_dict(config: TrainConfig) -> dict:
     return dataclasses.asdict(config)
+
+
+def config_from_dict(mapping: dict) -> TrainConfig:
+    """The TrainConfig saved by ``to_dict`` (e.g. in a checkpoint)."""
+    config = TrainConfig()
+    for key, value in _flatten(mapping).items():
+        set_key(config, key, value)
+    return config

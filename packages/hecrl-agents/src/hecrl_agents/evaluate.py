@@ -18,31 +18,41 @@ import torch
 from tqdm import tqdm
 
 from hecrl_agents.config import ConfigError, EvalConfig, parse_overrides, set_key
+from hecrl_agents.malloc import tune_malloc
 from hecrl_data.envs import make_env
 
 
 def evaluate(agent, env_id: str, env_kwargs: dict, config: EvalConfig, out: Path | None = None) -> dict:
-    """Run ``config.episodes`` episodes of ``agent`` and return the averaged final-step metrics."""
+    """Run ``config.episodes`` episodes of ``agent`` and return the averaged final-step metrics.
+
+    Videos show the front view and the goal frame; for agents with subgoals on envs that can draw them
+    (``env.unwrapped.render_subgoal``, the state cube envs) the current subgoal appears as ghost cubes."""
     kwargs = dict(env_kwargs)
     if config.max_steps is not None:
         kwargs["max_episode_steps"] = config.max_steps
     env = make_env(env_id, render_mode="rgb_array", **kwargs)
+    draw_subgoals = hasattr(agent, "current_subgoals") and hasattr(env.unwrapped, "render_subgoal")
     per_episode = []
     for k in tqdm(range(config.episodes), desc="evaluating", unit="episode", leave=False):
         record = out is not None and k < config.videos
         obs, info = env.reset(seed=config.seed + k)
         agent.reset_episode()
         goal_frame = info.get("goal_frame")
-        frames = [_frame(env, goal_frame)] if record else []
-        total, moved, steps = 0.0, 0, 0
+        frames = []
+        total, moved, steps, generated, fallbacks = 0.0, 0, 0, 0, 0
         while True:
             action = agent.act(obs["observation"][None], obs["goal"][None])[0]
+            selection = getattr(agent, "last_selection", None) or {}
+            if "fallback" in selection:
+                generated += 1
+                fallbacks += int(selection["fallback"].sum())
+            if record:  # the subgoal the agent acts toward, on the state it acts in
+                subgoal = agent.current_subgoals()[0] if draw_subgoals else None
+                frames.append(_frame(env, goal_frame, subgoal))
             obs, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             moved += bool(info.get("was_agent_object_interaction", False))
             steps += 1
-            if record:
-                frames.append(_frame(env, goal_frame))
             if terminated or truncated:
                 break
         result = {
@@ -54,11 +64,15 @@ def evaluate(agent, env_id: str, env_kwargs: dict, config: EvalConfig, out: Path
         }
         if "final_coverage" in info:
             result["final_coverage"] = float(info["final_coverage"])
+        if generated:
+            result["subgoal_fallback_rate"] = fallbacks / generated
         per_episode.append(result)
         if record:
+            frames.append(_frame(env, goal_frame))
             _write_video(out / f"episode_{k:03d}.mp4", frames, env.metadata.get("render_fps", 20))
     env.close()
-    metrics = {key: float(np.mean([r[key] for r in per_episode])) for key in per_episode[0]}
+    keys = dict.fromkeys(key for r in per_episode for key in r)
+    metrics = {key: float(np.mean([r[key] for r in per_episode if key in r])) for key in keys}
     metrics["episodes"] = len(per_episode)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -66,8 +80,8 @@ def evaluate(agent, env_id: str, env_kwargs: dict, config: EvalConfig, out: Path
     return metrics
 
 
-def _frame(env, goal_frame) -> np.ndarray:
-    frame = env.render()
+def _frame(env, goal_frame, subgoal=None) -> np.ndarray:
+    frame = env.render() if subgoal is None else env.unwrapped.render_subgoal(subgoal, views=[0])[0]
     if goal_frame is None:
         return frame
     gap = np.full((frame.shape[0], 4, 3), 255, dtype=np.uint8)
@@ -81,10 +95,37 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
     iio.imwrite(path, np.stack(frames), fps=fps, codec="libx264", macro_block_size=1)
 
 
+VARIANTS = {  # EC-SGIQL test-time ablations (../shared/spec/agents.md 5.2)
+    "ours": {"use_filter": True, "disable_subgoals": False},
+    "max-value": {"use_filter": False, "disable_subgoals": False},
+    "random-sample": {"use_filter": False, "num_samples": 1, "disable_subgoals": False},
+    "ec-iql": {"disable_subgoals": True},
+}
+
+
+def apply_overrides(agent, config: EvalConfig, overrides: dict) -> None:
+    """EvalConfig keys, and ``sgiql.*`` test-time keys of an EC-SGIQL agent (e.g. sgiql.num_samples=64)."""
+    for key, value in overrides.items():
+        if key.startswith("sgiql."):
+            sgiql = getattr(agent, "sgiql", None)
+            if sgiql is None:
+                raise ConfigError(
+                    f"{key}: the checkpoint's agent ({type(agent).__name__}) has no subgoal settings"
+                )
+            set_key(sgiql, key.removeprefix("sgiql."), value)
+            sgiql.check()
+        else:
+            set_key(config, key, value)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """hecrl-eval --checkpoint FILE [--out DIR] [key=value ...] (keys of EvalConfig, e.g. episodes=100)."""
+    """hecrl-eval --checkpoint FILE [options] [key=value ...]: evaluate a checkpoint in its env.
+
+    key=value: EvalConfig keys (episodes=100 max_steps=1000 videos=3) and, for EC-SGIQL, the test-time
+    subgoal keys (sgiql.num_samples=64 sgiql.reachability_threshold=-25 ...)."""
     import argparse
 
+    from hecrl_agents.ec_agents import ECIQL, ECSGIQL, combine
     from hecrl_agents.train import load_agent
 
     parser = argparse.ArgumentParser(description=main.__doc__)
@@ -94,15 +135,58 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument(
-        "overrides", nargs="*", help="EvalConfig keys, e.g. episodes=100 max_steps=1000 videos=3"
+        "--subgoal-checkpoint",
+        default=None,
+        help="EC-SGIQL from two runs: the low level of --checkpoint (EC-IQL or EC-SGIQL) and the "
+        "subgoal model of this one",
     )
+    parser.add_argument(
+        "--variant", choices=sorted(VARIANTS), default=None, help="EC-SGIQL test-time ablation"
+    )
+    parser.add_argument(
+        "--factoredness",
+        type=int,
+        default=None,
+        metavar="PAIRS",
+        help="instead of episodes: modified entities per first subgoal over PAIRS random (start, goal) pairs",
+    )
+    parser.add_argument(
+        "--sweep", default=None, metavar="COUNTS", help="object counts to evaluate on, e.g. 1,2,3,4,5,6"
+    )
+    parser.add_argument("overrides", nargs="*", help="key=value, see above")
     args = parser.parse_args(argv)
+    tune_malloc()  # reuse freed activation memory: 1.2-1.6x faster on CPU (see hecrl_agents.malloc)
     try:
         agent, checkpoint = load_agent(args.checkpoint, args.device)
+        if args.subgoal_checkpoint:
+            source, _ = load_agent(args.subgoal_checkpoint, args.device)
+            if not isinstance(agent, ECIQL) or not isinstance(source, ECSGIQL):
+                raise ConfigError(
+                    "--subgoal-checkpoint combines an EC-IQL/EC-SGIQL --checkpoint with an EC-SGIQL "
+                    "subgoal run; "
+                    f"got {type(agent).__name__} and {type(source).__name__}"
+                )
+            agent = combine(agent, source)
+        elif isinstance(agent, ECSGIQL) and not agent.sgiql.train_agent:
+            raise ConfigError(
+                f"{args.checkpoint} holds only a trained diffuser (sgiql.train_agent=false); evaluate it as "
+                "--checkpoint LOW_LEVEL.pt --subgoal-checkpoint THIS.pt"
+            )
         config = EvalConfig(**checkpoint["config"]["eval"])
-        for key, value in parse_overrides(args.overrides).items():
-            set_key(config, key, value)
-    except (ConfigError, FileNotFoundError, RuntimeError) as error:
+        if args.variant:
+            if not hasattr(agent, "sgiql"):
+                raise ConfigError(
+                    f"--variant needs an EC-SGIQL agent; the checkpoint holds {type(agent).__name__}"
+                )
+            if agent.sgiql.generator == "awr" and args.variant in ("max-value", "random-sample"):
+                raise ConfigError(
+                    f"--variant {args.variant} selects among diffusion samples; this is an AWR agent"
+                )
+            for key, value in VARIANTS[args.variant].items():
+                setattr(agent.sgiql, key, value)
+        apply_overrides(agent, config, parse_overrides(args.overrides))
+        counts = [int(n) for n in args.sweep.split(",")] if args.sweep else None
+    except (ConfigError, FileNotFoundError, RuntimeError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     env_id = config.env_id or checkpoint["env_id"]
@@ -111,10 +195,35 @@ def main(argv: list[str] | None = None) -> None:
         if args.out
         else Path(args.checkpoint).parent.parent / "eval" / Path(args.checkpoint).stem
     )
-    with torch.no_grad():
-        metrics = evaluate(agent, env_id, checkpoint["env_kwargs"], config, out)
-    print(json.dumps({"env_id": env_id, "eval": asdict(config), "metrics": metrics}, indent=2))
-    print(f"wrote {out / 'metrics.json'} and {min(config.videos, config.episodes)} video(s) in {out}")
+    report = {"env_id": env_id, "eval": asdict(config)}
+    if hasattr(agent, "sgiql"):
+        report["sgiql"] = asdict(agent.sgiql)
+    try:
+        with torch.no_grad():
+            if args.factoredness is not None:
+                from hecrl_agents.generalisation import factoredness
+
+                report["factoredness"] = factoredness(
+                    agent, env_id, checkpoint["env_kwargs"], args.factoredness
+                )
+                out.mkdir(parents=True, exist_ok=True)
+                (out / "factoredness.json").write_text(json.dumps(report, indent=2))
+                written = out / "factoredness.json"
+            elif counts:
+                from hecrl_agents.generalisation import generalisation_sweep
+
+                report["sweep"] = generalisation_sweep(
+                    agent, env_id, checkpoint["env_kwargs"], counts, config, out
+                )
+                written = out / "sweep.json"
+            else:
+                report["metrics"] = evaluate(agent, env_id, checkpoint["env_kwargs"], config, out)
+                written = out / "metrics.json"
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
+    print(json.dumps(report, indent=2))
+    print(f"wrote {written}")
 
 
 if __name__ == "__main__":

@@ -90,14 +90,10 @@ class GCIQL(nn.Module):
         self.obs_shape = tuple(obs_shape)
         self.action_dim = action_dim
         self.normalizer = normalizer
-        obs_dim = int(np.prod(obs_shape))
+        self.seed = seed
         with torch.random.fork_rng(devices=[]):  # seeded initialisation without touching the global RNG
             torch.manual_seed(seed)
-            size = {"hidden": self.config.hidden_dim, "depth": self.config.num_layers}
-            self.actor = Actor(obs_dim, obs_dim, action_dim, **size)
-            self.value = ValueNet(obs_dim, obs_dim, **size)
-            self.critic = TwinQ(obs_dim, obs_dim, action_dim, **size)
-            self._build_extra(obs_dim, size)
+            self._build_networks()
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         lr = self.config.lr
         self.optimizers = {
@@ -107,6 +103,15 @@ class GCIQL(nn.Module):
         }
         self._add_optimizers(lr)
         self.reset_episode()
+
+    def _build_networks(self) -> None:
+        """actor, value and critic (flat MLPs here; the entity-centric agents build EITs)."""
+        obs_dim = int(np.prod(self.obs_shape))
+        size = {"hidden": self.config.hidden_dim, "depth": self.config.num_layers}
+        self.actor = Actor(obs_dim, obs_dim, self.action_dim, **size)
+        self.value = ValueNet(obs_dim, obs_dim, **size)
+        self.critic = TwinQ(obs_dim, obs_dim, self.action_dim, **size)
+        self._build_extra(obs_dim, size)
 
     def _build_extra(self, obs_dim: int, size: dict) -> None:
         pass
@@ -224,7 +229,7 @@ class GCIQL(nn.Module):
     def reset_episode(self, rows=None) -> None:
         """Forget per-episode state (HIQL's subgoal schedule) of every env, or of the batch ``rows`` that
         just reset; call it at every env reset."""
-        if rows is None or getattr(self, "_t", None) is None:
+        if rows is None or getattr(self, "_t", None) is None or np.max(rows, initial=-1) >= len(self._t):
             self._t = None  # per env of the batch: steps since reset; sized on the next act()
             self._subgoal = None
         else:
@@ -248,7 +253,7 @@ class GCIQL(nn.Module):
         Accepts one observation or a batch (a leading axis); returns (action, None).
         """
         obs, goal = np.asarray(observation["observation"]), np.asarray(observation["goal"])
-        single = obs.shape == self.obs_shape
+        single = obs.ndim == len(self.obs_shape)
         if episode_start is not None and np.any(episode_start):
             self.reset_episode(np.flatnonzero(np.atleast_1d(episode_start)))
         actions = self.act(obs[None] if single else obs, goal[None] if single else goal)
@@ -327,3 +332,9 @@ class HIQL(GCIQL):
             self._subgoal = torch.where(done[:, None], g, self._subgoal)  # after num_subgoals: the goal
             self._t += 1
             return self.actor(s, self._subgoal).float().cpu().numpy()
+
+    def current_subgoals(self) -> np.ndarray | None:
+        """The subgoals the agent is heading for, in observation units (B, *obs_shape)."""
+        if self._subgoal is None:
+            return None
+        return self.normalizer.unnormalize(self._subgoal.view(-1, *self.obs_shape)).cpu().numpy()

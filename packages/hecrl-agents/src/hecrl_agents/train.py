@@ -1,4 +1,4 @@
-"""``hecrl-train``: offline training of GCIQL / HIQL on a hecrl-data dataset.
+"""``hecrl-train``: offline training of GCIQL, HIQL, EC-IQL, EC-SGIQL or EC-Diffuser on a hecrl-data dataset.
 
     hecrl-train [--config FILE] [key=value ...]       e.g. preset=ppp-cube-state/gciql dataset=data/ppp3
 
@@ -19,16 +19,36 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hecrl_agents.config import AGENTS, ConfigError, TrainConfig, all_keys, build_config, to_dict
+from hecrl_agents.config import (
+    AGENTS,
+    ENTITY_AGENTS,
+    ConfigError,
+    TrainConfig,
+    all_keys,
+    build_config,
+    config_from_dict,
+    to_dict,
+)
+from hecrl_agents.ec_agents import ECIQL, ECSGIQL
+from hecrl_agents.ec_diffuser import ECDiffuser, window_stats
 from hecrl_agents.evaluate import evaluate
-from hecrl_agents.iql import GCIQL, HIQL, IQLConfig
+from hecrl_agents.iql import GCIQL, HIQL
+from hecrl_agents.malloc import tune_malloc
 from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_data.dataset import Dataset
 from hecrl_data.episode_file import DatasetError
 from hecrl_data.sampler import GoalConditionedSampler, SamplerConfig
+from hecrl_data.windows import WindowSampler
 
-AGENT_CLASSES = {"gciql": GCIQL, "hiql": HIQL}
+AGENT_CLASSES = {
+    "gciql": GCIQL,
+    "hiql": HIQL,
+    "ec-iql": ECIQL,
+    "ec-sgiql": ECSGIQL,
+    "ec-diffuser": ECDiffuser,
+}
 OBS_KEY = "observations/observation"
+POSTFIX = ("value/mean", "actor/loss", "diffuser/loss", "goal_actor/loss", "loss")  # shown on the bar
 
 
 def resolve_device(name: str) -> torch.device:
@@ -41,6 +61,23 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def make_agent(config: TrainConfig, obs_shape: tuple, action_dim: int, stats, seed: int = 0):
+    """An untrained agent of ``config.agent``; ``stats`` is an ObsNormalizer (IQL family) or the
+    min/max dict of EC-Diffuser."""
+    try:
+        if config.agent == "ec-diffuser":
+            return ECDiffuser(obs_shape, action_dim, stats, config.ecd, seed=seed)
+        if config.agent == "ec-iql":
+            return ECIQL(obs_shape, action_dim, stats, config.iql, seed=seed, eit=config.eit)
+        if config.agent == "ec-sgiql":
+            return ECSGIQL(
+                obs_shape, action_dim, stats, config.iql, seed=seed, eit=config.eit, sgiql=config.sgiql
+            )
+        return AGENT_CLASSES[config.agent](obs_shape, action_dim, stats, config.iql, seed=seed)
+    except ValueError as error:
+        raise ConfigError(f"agent={config.agent}: {error}") from error
+
+
 def build_agent(config: TrainConfig, dataset: Dataset, device: torch.device):
     spec = dataset.keys().get(OBS_KEY)
     if spec is None:
@@ -48,15 +85,19 @@ def build_agent(config: TrainConfig, dataset: Dataset, device: torch.device):
     if np.dtype(spec["dtype"]).kind == "u":
         raise ConfigError(
             f"{dataset.root} holds image observations {spec['shape']}; "
-            "GCIQL/HIQL train on states or on encoded latents"
+            "the agents train on states or on encoded latents"
         )
-    frames, _ = dataset.load([OBS_KEY])
-    normalizer = ObsNormalizer.from_frames(frames[OBS_KEY])
+    if config.agent in ENTITY_AGENTS and len(spec["shape"]) != 2:
+        raise ConfigError(
+            f"agent={config.agent} needs entity observations (M, F); {dataset.root} has {spec['shape']}"
+        )
+    frames, _ = dataset.load([OBS_KEY, "actions"] if config.agent == "ec-diffuser" else [OBS_KEY])
+    if config.agent == "ec-diffuser":
+        stats = window_stats(frames[OBS_KEY], frames["actions"])
+    else:
+        stats = ObsNormalizer.from_frames(frames[OBS_KEY])
     action_dim = dataset.keys()["actions"]["shape"][0]
-    agent = AGENT_CLASSES[config.agent](
-        tuple(spec["shape"]), action_dim, normalizer, config.iql, seed=config.seed
-    )
-    return agent.to(device)
+    return make_agent(config, tuple(spec["shape"]), action_dim, stats, seed=config.seed).to(device)
 
 
 def load_agent(path: str | Path, device: str = "cpu"):
@@ -65,12 +106,15 @@ def load_agent(path: str | Path, device: str = "cpu"):
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     checkpoint = torch.load(path, map_location=resolve_device(device), weights_only=False)
-    config = checkpoint["config"]
-    normalizer = ObsNormalizer(np.zeros(checkpoint["obs_shape"][-1]), np.ones(checkpoint["obs_shape"][-1]))
-    iql = IQLConfig(**config["iql"])
-    agent = AGENT_CLASSES[config["agent"]](
-        tuple(checkpoint["obs_shape"]), checkpoint["action_dim"], normalizer, iql
-    )
+    config = config_from_dict(checkpoint["config"])
+    shape, action_dim = tuple(checkpoint["obs_shape"]), checkpoint["action_dim"]
+    f = shape[-1]
+    if config.agent == "ec-diffuser":
+        ones = {"obs_min": -np.ones(f), "obs_max": np.ones(f)}
+        stats = {**ones, "action_min": -np.ones(action_dim), "action_max": np.ones(action_dim)}
+    else:
+        stats = ObsNormalizer(np.zeros(f), np.ones(f))  # the real statistics are in the state dict
+    agent = make_agent(config, shape, action_dim, stats)
     agent.load_checkpoint(checkpoint)
     return agent.to(resolve_device(device)).eval(), checkpoint
 
@@ -90,8 +134,13 @@ class Trainer:
         self.device = resolve_device(config.device)
         self.out = Path(config.out)
         self.dataset = Dataset(config.dataset)
-        sampler_config = SamplerConfig(batch_size=config.batch_size, subgoal_steps=config.subgoal_steps)
-        self.sampler = GoalConditionedSampler(self.dataset, sampler_config, seed=config.seed)
+        if config.agent == "ec-diffuser":
+            self.sampler = WindowSampler(
+                self.dataset, config.ecd.horizon, batch_size=config.batch_size, seed=config.seed
+            )
+        else:
+            sampler_config = SamplerConfig(batch_size=config.batch_size, subgoal_steps=config.subgoal_steps)
+            self.sampler = GoalConditionedSampler(self.dataset, sampler_config, seed=config.seed)
         self.agent = build_agent(config, self.dataset, self.device)
         if config.compile:
             compile_networks(self.agent)
@@ -176,8 +225,12 @@ class Trainer:
                     writer.add_scalar(f"train/{key}", value, self.step)
                 rate = (self.step - start_step) / (time.perf_counter() - started)
                 writer.add_scalar("train/updates_per_second", rate, self.step)
-                bar.set_postfix(v=f"{metrics['value/mean']:.2f}", actor=f"{metrics['actor/loss']:.3f}")
+                shown = [k for k in POSTFIX if k in metrics]
+                bar.set_postfix({k.split("/")[0]: f"{metrics[k]:.3f}" for k in shown})
             if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
+                if not self.can_act:  # a diffuser-only run: nothing to roll out yet
+                    self.save("latest")
+                    continue
                 result = self.evaluate()
                 for key, value in result.items():
                     writer.add_scalar(f"eval/{key}", value, self.step)
@@ -192,6 +245,11 @@ class Trainer:
         bar.close()
         writer.close()
         return self.history[-1] if self.history else {}
+
+    @property
+    def can_act(self) -> bool:
+        """False for an EC-SGIQL run that trains only the diffuser (``sgiql.train_agent=false``)."""
+        return self.config.agent != "ec-sgiql" or self.config.sgiql.train_agent
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -208,6 +266,7 @@ def main(argv: list[str] | None = None) -> None:
         "overrides", nargs="*", help="key=value, e.g. preset=smoke/gciql dataset=DIR iql.alpha=0.2"
     )
     args = parser.parse_args(argv)
+    tune_malloc()  # reuse freed activation memory: 1.2-1.6x faster on CPU (see hecrl_agents.malloc)
     try:
         overrides = args.overrides + ([f"device={args.device}"] if args.device else [])
         config = build_config(args.config, overrides)

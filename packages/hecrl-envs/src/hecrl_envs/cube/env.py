@@ -16,9 +16,16 @@ Observation (a Dict, GoalEnv style):
   ``compute_reward`` on them is the success test: every cube within 0.04 m (3-D) of its goal.
 
 Episodes never terminate at the goal unless ``terminate_at_goal=True``: success is judged at the end.
+
+``render_subgoal(subgoal)`` draws a state-shaped entity array (e.g. an agent's subgoal) into the camera
+images as translucent ghosts: a box of each cube's colour at its subgoal pose and a sphere at the subgoal's
+gripper position. Rows are matched to the entities by their identity features, so their order is free.
 """
 
 from __future__ import annotations
+
+import functools
+import itertools
 
 import mujoco
 import numpy as np
@@ -26,7 +33,16 @@ from gymnasium import spaces
 
 from hecrl_envs.cube import layout
 from hecrl_envs.ur5e.assets import CameraSpec
-from hecrl_envs.ur5e.base_env import HOME_QPOS, POS_OFFSET, POS_SCALE, UR5eEnv, quat_of_yaw, yaw_of_quat
+from hecrl_envs.ur5e.base_env import (
+    HOME_QPOS,
+    POS_OFFSET,
+    POS_SCALE,
+    UR5eEnv,
+    quat_of_yaw,
+    rot_z,
+    yaw_of_quat,
+)
+from hecrl_envs.ur5e.rendering import SceneGeom
 
 FRONT_CAMERA = CameraSpec("front_pixels", (1.053, -0.014, 0.639), (0, 1, 0, -0.628, 0.001, 0.778))
 SIDE_CAMERA = CameraSpec("side_pixels", (0.414, -0.753, 0.639), (1, 0, 0, -0.001, 0.628, 0.778))
@@ -38,6 +54,33 @@ REWARD_TYPES = ("sparse", "step")
 FIRST_CUBE_QPOS = 14  # robot qpos come first: 6 arm + 8 gripper joints
 AGENT_FEATURES = 6
 CUBE_FEATURES = 5
+# Subgoal ghosts (render_subgoal): cube boxes slightly larger than the cubes, so that a ghost on top of its
+# cube tints it instead of flickering against its faces; the gripper as a small sphere.
+GHOST_CUBE_SCALE = 1.05
+GHOST_CUBE_ALPHA = 0.45
+GHOST_AGENT_RADIUS = 0.015
+GHOST_AGENT_RGBA = (1.0, 1.0, 1.0, 0.55)
+
+
+@functools.cache
+def _permutations(size: int) -> np.ndarray:
+    return np.array(list(itertools.permutations(range(size))), dtype=np.intp)
+
+
+def match_rows(cost: np.ndarray) -> np.ndarray:
+    """``assigned[i]``: the column given to row i of a square cost matrix, minimising the total cost.
+
+    The Hungarian method (scipy) where scipy is installed, else an exhaustive search (7 rows at most here).
+    """
+    try:
+        from scipy.optimize import linear_sum_assignment
+    except ImportError:  # scipy is not a dependency of hecrl-envs
+        perms = _permutations(len(cost))
+        return perms[np.argmin(cost[np.arange(len(cost)), perms].sum(axis=1))]
+    rows, cols = linear_sum_assignment(cost)
+    assigned = np.empty(len(cost), dtype=np.intp)
+    assigned[rows] = cols
+    return assigned
 
 
 class CubeEnv(UR5eEnv):
@@ -185,6 +228,61 @@ class CubeEnv(UR5eEnv):
         if self.goal_observation:
             obs["goal"] = self._goal_obs.copy()
         return obs
+
+    # ----- subgoal rendering -----
+    def render_subgoal(self, subgoal: np.ndarray, views: list[int] | None = None) -> np.ndarray:
+        """``render_views(views)`` with ``subgoal`` drawn in as translucent ghosts: (V, H, W, 3) uint8.
+
+        ``subgoal``: an entity array shaped like the state observation, (1 + n, 6 + K), in the same
+        normalised units. Each cube is drawn as a translucent box of its colour at the position and yaw of
+        the subgoal row whose identity one-hot (columns 6:) is closest to the cube's own (one row per
+        entity, total squared distance minimised), so the row order does not matter; the agent's row
+        (identity slot 0) is drawn as a small translucent sphere at its gripper position. Only the picture
+        changes: the ghosts are added to the rendered scene, never to the model or the physics state.
+        """
+        return self._renderer.render(self.data, views, extra_geoms=self._subgoal_geoms(subgoal))
+
+    def _subgoal_geoms(self, subgoal: np.ndarray) -> list[SceneGeom]:
+        n, f = self.num_cubes, self.feature_dim
+        array = np.asarray(subgoal)
+        if array.shape != (1 + n, f):
+            raise ValueError(
+                f"subgoal has shape {array.shape}; expected ({1 + n}, {f}): 1 agent + {n} cube rows of "
+                f"{AGENT_FEATURES} features + {self.num_identities} identity features, like the state "
+                "observation"
+            )
+        try:
+            array = array.astype(np.float64)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"subgoal of dtype {array.dtype} is not numeric") from error
+        if not np.all(np.isfinite(array)):
+            raise ValueError(
+                f"subgoal contains NaN or inf at (row, column) {np.argwhere(~np.isfinite(array)).tolist()}"
+            )
+        # Entity e (0 the agent, 1 + i cube i) gets subgoal row rows[e].
+        identities = self._state_template[:, AGENT_FEATURES:].astype(np.float64)
+        cost = ((identities[:, None, :] - array[None, :, AGENT_FEATURES:]) ** 2).sum(axis=-1)
+        rows = array[match_rows(cost)]
+        positions = rows[:, :3] / POS_SCALE + POS_OFFSET
+        geoms = []
+        size = np.full(3, GHOST_CUBE_SCALE * layout.CUBE_HALF_SIZE)
+        for i in range(n):
+            yaw = np.arctan2(rows[1 + i, 4], rows[1 + i, 3])
+            rgba = self.model.geom_rgba[self._cube_geoms[i]].copy()
+            rgba[3] = GHOST_CUBE_ALPHA
+            geoms.append(
+                SceneGeom(mujoco.mjtGeom.mjGEOM_BOX, size, positions[1 + i], rot_z(yaw).ravel(), rgba)
+            )
+        geoms.append(
+            SceneGeom(
+                mujoco.mjtGeom.mjGEOM_SPHERE,
+                np.full(3, GHOST_AGENT_RADIUS),
+                positions[0],
+                np.eye(3).ravel(),
+                np.array(GHOST_AGENT_RGBA),
+            )
+        )
+        return geoms
 
     # ----- success and reward -----
     def cube_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:

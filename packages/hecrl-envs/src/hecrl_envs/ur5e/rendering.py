@@ -9,16 +9,50 @@ Two render qualities:
 - ``"full"``: MuJoCo's defaults (shadows, reflections, 4x multisampling) on the original meshes.
 
 One ``mujoco.Renderer`` per environment, created on first use and reused.
+
+``render(..., extra_geoms=...)`` draws decorative geoms (``SceneGeom``: e.g. translucent subgoal ghosts)
+into the scene of every view after ``update_scene``: they appear in the picture only, never in either
+model, so the physics is untouched.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
 RENDER_QUALITIES = ("fast", "full")
+
+
+class SceneGeom(NamedTuple):
+    """A decorative geom drawn into the rendered scene only: world-frame pose, MuJoCo geom size."""
+
+    type: int  # a mujoco.mjtGeom value, e.g. mujoco.mjtGeom.mjGEOM_BOX
+    size: np.ndarray  # (3,) as in MjModel.geom_size (half-sizes for a box, radius first for a sphere)
+    pos: np.ndarray  # (3,) centre, metres
+    mat: np.ndarray  # (9,) row-major rotation matrix
+    rgba: np.ndarray  # (4,) colour; alpha < 1 draws it translucent
+
+
+def add_scene_geoms(scene: mujoco.MjvScene, geoms: Sequence[SceneGeom]) -> None:
+    """Append ``geoms`` to ``scene`` (after ``update_scene``, before rendering)."""
+    if scene.ngeom + len(geoms) > scene.maxgeom:
+        raise RuntimeError(
+            f"the scene holds {scene.ngeom} of at most {scene.maxgeom} geoms; {len(geoms)} more do not fit"
+        )
+    for geom in geoms:
+        mujoco.mjv_initGeom(
+            scene.geoms[scene.ngeom],
+            int(geom.type),
+            np.asarray(geom.size, dtype=np.float64),
+            np.asarray(geom.pos, dtype=np.float64),
+            np.asarray(geom.mat, dtype=np.float64).ravel(),
+            np.asarray(geom.rgba, dtype=np.float32),
+        )
+        scene.ngeom += 1
 
 
 class MultiViewRenderer:
@@ -77,8 +111,16 @@ class MultiViewRenderer:
         mujoco.mj_camlight(self.model, d)
         return d
 
-    def render(self, physics_data: mujoco.MjData, views: list[int] | None = None) -> np.ndarray:
-        """Images (len(views), H, W, 3) uint8 of the cameras at positions ``views`` (default: all)."""
+    def render(
+        self,
+        physics_data: mujoco.MjData,
+        views: list[int] | None = None,
+        extra_geoms: Sequence[SceneGeom] | None = None,
+    ) -> np.ndarray:
+        """Images (len(views), H, W, 3) uint8 of the cameras at positions ``views`` (default: all).
+
+        ``extra_geoms``: decorative geoms added to every view's scene (drawn, not simulated).
+        """
         if self._renderer is None:
             self._renderer = self._make_renderer()
         data = self._sync(physics_data)
@@ -89,6 +131,8 @@ class MultiViewRenderer:
             if self.quality == "fast":  # update_scene resets the flags from the model defaults
                 self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
                 self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            if extra_geoms:
+                add_scene_geoms(self._renderer.scene, extra_geoms)
             self._renderer.render(out=out[k])
         return out
 

@@ -1,0 +1,147 @@
+"""EC-IQL and EC-SGIQL training updates, and EC-SGIQL's subgoal selection, against the machine's limit.
+
+PPP-Cube-3 state shapes (entities (4, 13), 5-D actions), batch 512, the paper's network sizes (EIT
+d = 64, H = 256; diffuser 8 layers, d = 64). Every figure is shown beside its FLOP count (matmuls and
+attention, counted by torch.utils.flop_counter, forward and backward) divided by this CPU's matmul
+rate (measured in the same run on a large square matmul, float32 and bfloat16): the time the work
+would take at the machine's limit. Also the diffuser's update on its own (the rest of an EC-SGIQL
+update is EC-IQL's).
+
+For scale, the issue quotes the paper's reference code on this CPU (eager, synthetic batch-512
+inputs): 640 ms per EC-SGIQL update (V 120, Q 180, pi 120, diffuser 330), 360 ms per EC-IQL update,
+650 ms per subgoal selection with N = 256. Quoted, not measured here.
+
+    uv run python benchmarks/bench_ec_agents.py            # appends to docs/benchmarks.md
+    uv run python benchmarks/bench_ec_agents.py --quick    # fewer repetitions, prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from bench_agents import ACTIONS, BATCH, SHAPE, batch  # the same random PPP-Cube-3 state batches
+from report import append_section, machine_info  # benchmarks/report.py
+from torch.utils.flop_counter import FlopCounterMode
+
+from hecrl_agents.ec_agents import ECIQL, ECSGIQL, SGIQLConfig
+from hecrl_agents.iql import IQLConfig
+from hecrl_agents.malloc import tune_malloc
+from hecrl_agents.normalizer import ObsNormalizer
+
+SAMPLES = 256
+REFERENCE_MS = {"EC-IQL update": 360, "EC-SGIQL update": 640, "subgoal selection": 650}
+
+
+def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
+    """FLOP/s of an n x n matmul: the machine's practical limit for dense work."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    for _ in range(2):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n**3 * reps / (time.perf_counter() - t0)
+
+
+def timed(fn, reps: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - t0) / reps
+
+
+def flops(fn) -> int:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def make(cls, precision: str, **sgiql):
+    normalizer = ObsNormalizer(np.zeros(SHAPE[-1]), np.ones(SHAPE[-1]))
+    kwargs = {"sgiql": SGIQLConfig(**sgiql)} if cls is ECSGIQL else {}
+    return cls(SHAPE, ACTIONS, normalizer, IQLConfig(precision=precision), **kwargs)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--reps", type=int, default=10, help="timed repetitions per figure")
+    parser.add_argument("--quick", action="store_true", help="3 repetitions, print only")
+    args = parser.parse_args()
+    tuned = tune_malloc()
+    reps = 3 if args.quick else args.reps
+    rng = np.random.default_rng(0)
+    batches = [batch(rng) for _ in range(4)]
+    rates = {"float32": matmul_rate(torch.float32), "bfloat16": matmul_rate(torch.bfloat16)}
+    print({k: f"{v / 1e9:.0f} GFLOP/s" for k, v in rates.items()})
+    obs = rng.normal(size=(1, *SHAPE)).astype(np.float32)
+
+    rows = []
+    for precision in ("float32", "bfloat16"):
+        cases = {
+            "EC-IQL update": (make(ECIQL, precision), "update"),
+            "EC-SGIQL update": (make(ECSGIQL, precision), "update"),
+            "diffuser update alone": (make(ECSGIQL, precision, train_agent=False), "update"),
+            "subgoal selection": (make(ECSGIQL, precision, num_samples=SAMPLES), "select"),
+        }
+        for name, (agent, kind) in cases.items():
+            if kind == "update":
+                i = iter(range(10**9))
+
+                def work(agent=agent, i=i):
+                    return agent.update(batches[next(i) % len(batches)])
+            else:
+                s = agent.prepare(obs)
+
+                def work(agent=agent, s=s):
+                    return agent.propose_subgoals(s, s)
+
+            seconds = timed(work, reps)
+            count = flops(work)
+            limit = count / rates[precision]
+            reference = REFERENCE_MS.get(name)
+            rows.append(
+                (name, precision, seconds * 1e3, count / 1e9, limit * 1e3, seconds / limit, reference)
+            )
+            print(
+                f"{name:24s} {precision:9s} {seconds * 1e3:8.1f} ms  {count / 1e9:6.1f} GFLOP  "
+                f"limit {limit * 1e3:6.1f} ms  ({seconds / limit:.1f}x)"
+            )
+
+    table = [
+        "| figure | precision | ms | GFLOP | ms at the matmul limit | / limit | reference ms (quoted) "
+        "| speed-up vs reference |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, precision, ms, gflop, limit_ms, ratio, reference in rows:
+        ref = f"{reference}" if reference else "-"
+        speedup = f"{reference / ms:.2f}x" if reference else "-"
+        table.append(
+            f"| {name} | {precision} | {ms:.1f} | {gflop:.2f} | {limit_ms:.1f} | {ratio:.1f}x | {ref} "
+            f"| {speedup} |"
+        )
+    text = "\n".join(table)
+    print(text)
+    if not args.quick:
+        extra = (
+            f"batch {BATCH}, entities {SHAPE}, {ACTIONS}-D actions, N = {SAMPLES} candidates, "
+            f"10 denoising steps; {reps} timed repetitions; {torch.get_num_threads()} torch threads",
+            f"matmul limit measured in this run (2048^2): float32 {rates['float32'] / 1e9:.0f} GFLOP/s, "
+            f"bfloat16 {rates['bfloat16'] / 1e9:.0f} GFLOP/s",
+            "bfloat16 = autocast of the hidden layers; output heads and losses in float32",
+            f"malloc tuned (hecrl_agents.malloc): {tuned}",
+            "the reference figures are quoted by the issue (the paper's code, eager, this CPU), not "
+            "measured here",
+        )
+        append_section("bench_ec_agents.py", machine_info(("torch", "numpy")), text, extra)
+
+
+if __name__ == "__main__":
+    main()
