@@ -312,8 +312,16 @@ def to_dict(config: TrainConfig) -> dict:
 
 
 def config_from_dict(mapping: dict) -> TrainConfig:
-    """The TrainConfig saved by ``to_dict`` (e.g. in a checkpoint)."""
+    """The TrainConfig saved by ``to_dict`` (e.g. in a checkpoint). Keys this version no longer has are
+    skipped with a warning, so older checkpoints still load."""
+    import warnings
+
     config = TrainConfig()
     for key, value in _flatten(mapping).items():
-        set_key(config, key, value)
+        try:
+            set_key(config, key, value)
+        except ConfigError as error:
+            if not str(error).startswith("unknown config key"):
+                raise
+            warnings.warn(f"ignoring {key!r} of a saved config: {error}", stacklevel=2)
     return config

@@ -34,7 +34,10 @@ _SAMPLE_SEED_OFFSET = 7919  # test-time noise stream differs from the training o
 
 @dataclass
 class ECDiffuserConfig:
-    """EC-Diffuser hyperparameters (defaults: the reference's base config with HECRL's H = 5, T = 10)."""
+    """EC-Diffuser hyperparameters (defaults: the reference's base config with HECRL's H = 5, T = 10).
+
+    The batch size is hecrl-train's ``batch_size`` (the presets: 64). The reference uses batch 32 with 2
+    gradient-accumulation steps of mean losses: the same gradient as one batch of 64 with a mean loss."""
 
     horizon: int = 5
     """H: time slots of a window; H - 1 states, then the goal."""
@@ -50,9 +53,6 @@ class ECDiffuserConfig:
     """Width of the action / entity projections and decoders."""
     lr: float = 8e-5
     """Adam learning rate (no weight decay, no gradient clipping, no schedule)."""
-    batch_size: int = 64
-    """Rows per update. The reference uses batch 32 with 2 gradient-accumulation steps of mean losses,
-    which is the same gradient as one batch of 64 with a mean loss."""
     action_weight: float = 10.0
     """L1 weight on slot 0's action dims (the executed action); every other element has weight 1."""
     ema_decay: float = 0.995
