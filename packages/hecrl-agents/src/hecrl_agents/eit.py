@@ -14,6 +14,7 @@ and gate from an action embedding; zero-initialised, so Q starts constant). See 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -24,6 +25,7 @@ from hecrl_agents.networks import Float32Linear
 
 EXPLICIT_PARTICLE_FEATURES = 6  # DLP: x, y, scale_x, scale_y, depth, transparency
 SMALL_ATTENTION = 64  # queries x keys up to which EntityAttention avoids the fused kernel
+PACK = 4  # samples packed into one sequence for the fused kernel (see EntityAttention)
 
 
 @dataclass
@@ -80,10 +82,19 @@ class EntityAttention(nn.Module):
             scores = ((q[:, :, None] * k[:, None]) @ g) * (d // h) ** -0.5  # (B, N, M, heads)
             weights = torch.softmax(scores.float(), dim=2).to(v.dtype)
             return self.out(((weights @ g.t()) * v[:, None]).sum(2))
+        # Self-attention over a dozen tokens: pack PACK samples into one sequence with a block-diagonal
+        # mask, so the fused kernel runs a quarter as many (sequence, head) problems (2.4x faster here).
+        pack = next(g for g in (PACK, 2, 1) if b % g == 0) if n == m and n * PACK <= 64 else 1
         with torch.autocast(x.device.type, enabled=False):
-            q, k, v = (z.float().view(b, -1, h, d // h).transpose(1, 2) for z in (q, k, v))
-            y = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, d)
+            q, k, v = (z.float().reshape(b // pack, -1, h, d // h).transpose(1, 2) for z in (q, k, v))
+            mask = _block_diagonal(n, pack, x.device) if pack > 1 else None
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(b, n, d)
         return self.out(y)
+
+
+@functools.cache
+def _block_diagonal(tokens: int, blocks: int, device: torch.device) -> torch.Tensor:
+    return torch.block_diag(*[torch.ones(tokens, tokens, dtype=torch.bool)] * blocks).to(device)
 
 
 class EITBlock(nn.Module):
