@@ -16,14 +16,12 @@ and M may differ between training and acting (only the feature size F is fixed).
 
 from __future__ import annotations
 
-import contextlib
 import copy
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 from torch import nn
-from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from hecrl_agents.diffusion import AdaLNTransformer, CosineSchedule, sinusoidal_embedding
 from hecrl_agents.iql import FUSED_ADAM
@@ -229,15 +227,9 @@ class ECDiffuser(nn.Module):
         return (a + 1) / 2 * (self.action_high - self.action_low) + self.action_low
 
     def autocast(self):
-        """bfloat16 matmuls (``precision="bfloat16"``); on CPUs also the plain (math) attention kernel,
-        because the fused CPU kernel's bfloat16 backward is slower than float32 at these sequence
-        lengths (measured: 0.6 s instead of 0.8 s per update of the full model, 1 thread)."""
-        bf16 = self.config.precision == "bfloat16"
-        stack = contextlib.ExitStack()
-        stack.enter_context(torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16))
-        if bf16 and self.device.type == "cpu":
-            stack.enter_context(sdpa_kernel([SDPBackend.MATH]))
-        return stack
+        """bfloat16 matmuls (``precision="bfloat16"``); attention itself runs in float32 (EntityAttention)."""
+        enabled = self.config.precision == "bfloat16"
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
 
     def _generator(self, kind: str) -> torch.Generator:
         """The training-noise or test-time-noise generator on the agent's device (made on first use)."""

@@ -56,9 +56,9 @@ class EntityAttention(nn.Module):
     """Multi-head attention without biases; queries from x, keys and values from ``context``.
 
     With few tokens (queries x keys <= ``SMALL_ATTENTION``, e.g. 4 entities) the scores of all heads are
-    one elementwise product and a matmul with a fixed 0/1 head-sum matrix; on CPU that is 1.5-4x faster
-    than the fused kernel, whose per-(sample, head) overhead dominates at head width 8. Larger sets use
-    the fused kernel in float32 (its bfloat16 CPU path is 2-3x slower at these sizes)."""
+    one elementwise product and a matmul with a fixed 0/1 head-sum matrix, faster on CPU than the fused
+    kernel, whose per-(sample, head) overhead dominates at head width 8. Larger sets use the fused kernel
+    in float32 (its bfloat16 CPU path is slower at these sizes). benchmarks/bench_attention.py measures."""
 
     def __init__(self, dim: int, heads: int):
         super().__init__()
@@ -83,7 +83,7 @@ class EntityAttention(nn.Module):
             weights = torch.softmax(scores.float(), dim=2).to(v.dtype)
             return self.out(((weights @ g.t()) * v[:, None]).sum(2))
         # Self-attention over a dozen tokens: pack PACK samples into one sequence with a block-diagonal
-        # mask, so the fused kernel runs a quarter as many (sequence, head) problems (2.4x faster here).
+        # mask, so the fused kernel runs a quarter as many (sequence, head) problems.
         pack = next(g for g in (PACK, 2, 1) if b % g == 0) if n == m and n * PACK <= 64 else 1
         with torch.autocast(x.device.type, enabled=False):
             q, k, v = (z.float().reshape(b // pack, -1, h, d // h).transpose(1, 2) for z in (q, k, v))

@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("overrides", nargs="*", help="key=value, see above")
     args = parser.parse_args(argv)
-    tune_malloc()  # reuse freed activation memory: 1.2-1.6x faster on CPU (see hecrl_agents.malloc)
+    tune_malloc()  # reuse freed activation memory: faster on CPU (see hecrl_agents.malloc)
     try:
         agent, checkpoint = load_agent(args.checkpoint, args.device)
         if args.subgoal_checkpoint:

@@ -1,9 +1,9 @@
-"""Keep freed activation memory in the process (glibc malloc), which makes CPU training 1.2-1.6x faster.
+"""Keep freed activation memory in the process (glibc malloc), which makes CPU training faster.
 
 PyTorch's CPU allocator is plain malloc. glibc serves large blocks (an activation of a batch-512 EIT
 is ~2 MB) by mmap and gives them back to the kernel on free, so every new tensor of every layer starts
-with page faults that zero its pages: measured here, an elementwise op on a fresh 2 MB tensor cost 4-10x
-its cached time. Raising the mmap and trim thresholds makes malloc reuse freed blocks instead. The
+with page faults that zero its pages (benchmarks/bench_attention.py measures the difference on an
+EIT forward + backward). Raising the mmap and trim thresholds makes malloc reuse freed blocks instead. The
 price: the process keeps its peak memory instead of returning it. ``hecrl-train``, ``hecrl-eval`` and
 the benchmarks call ``tune_malloc()``; set HECRL_NO_MALLOC_TUNING=1 to opt out. Other platforms and
 allocators are left alone.

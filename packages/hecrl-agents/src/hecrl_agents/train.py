@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> None:
         "overrides", nargs="*", help="key=value, e.g. preset=smoke/gciql dataset=DIR iql.alpha=0.2"
     )
     args = parser.parse_args(argv)
-    tune_malloc()  # reuse freed activation memory: 1.2-1.6x faster on CPU (see hecrl_agents.malloc)
+    tune_malloc()  # reuse freed activation memory: faster on CPU (see hecrl_agents.malloc)
     try:
         overrides = args.overrides + ([f"device={args.device}"] if args.device else [])
         config = build_config(args.config, overrides)
