@@ -126,6 +126,26 @@ def compile_networks(agent) -> None:
             module.forward = torch.compile(module.forward)
 
 
+# EC-SGIQL settings that only shape test-time subgoal selection: free to change when a run resumes.
+TEST_TIME_SGIQL = (
+    "num_samples",
+    "subgoal_interval",
+    "reachability_threshold",
+    "num_subgoals",
+    "use_filter",
+    "disable_subgoals",
+    "strict_ties",
+    "sample_seed",
+)
+
+
+def _training_settings(config: dict, free: tuple[str, ...]) -> dict:
+    out = {k: v for k, v in config.items() if k not in free}
+    if isinstance(out.get("sgiql"), dict):
+        out["sgiql"] = {k: v for k, v in out["sgiql"].items() if k not in TEST_TIME_SGIQL}
+    return out
+
+
 class Trainer:
     """Owns one run: dataset, sampler, agent, logging, evaluation and checkpoints."""
 
@@ -175,8 +195,8 @@ class Trainer:
             return False
         checkpoint = torch.load(path, map_location=self.device, weights_only=False)
         free = ("steps", "eval", "device", "eval_every", "log_every", "compile")  # may change on resume
-        saved = {k: v for k, v in checkpoint["config"].items() if k not in free}
-        current = {k: v for k, v in to_dict(self.config).items() if k not in free}
+        saved = _training_settings(checkpoint["config"], free)
+        current = _training_settings(to_dict(self.config), free)
         if saved != current:
             diff = sorted(k for k in current if saved.get(k) != current[k])
             raise ConfigError(
