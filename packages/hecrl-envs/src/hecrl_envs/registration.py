@@ -8,6 +8,8 @@ CUBE_ENTRY_POINT = "hecrl_envs.cube.env:CubeEnv"
 PPP_MAX_STEPS = {1: 500, 2: 800, 3: 1000, 4: 1200, 5: 1500, 6: 2000}
 # Stack variants: (id suffix, cubes, goal layout, episode limit).
 STACK_VARIANTS = (("2", 2, "stack", 500), ("3", 3, "stack", 1000), ("4-2", 4, "stack_pairs", 1200))
+TETRIS_ENTRY_POINT = "hecrl_envs.tetris.env:PushTetrisEnv"
+TETRIS_MAX_STEPS = {1: 500, 2: 800, 3: 1000, 4: 1200, 5: 1500, 6: 2000, 7: 2000}
 
 
 def _specs() -> dict[str, dict]:
@@ -23,6 +25,10 @@ def _specs() -> dict[str, dict]:
             entry_point=CUBE_ENTRY_POINT,
             max_episode_steps=steps,
             kwargs={"num_cubes": n, "goal_layout": goal_layout},
+        )
+    for n, steps in TETRIS_MAX_STEPS.items():
+        specs[f"HECRL/Push-Tetris-{n}-v0"] = dict(
+            entry_point=TETRIS_ENTRY_POINT, max_episode_steps=steps, kwargs={"num_objects": n}
         )
     return specs
 

@@ -1,0 +1,348 @@
+"""Push-Tetris: a pusher disc moves 1-7 Tetris blocks to goal poses in 2-D (pymunk physics).
+
+World 512 x 512 px (y down), walls at the border, a kinematic pusher (radius 15) that tracks the target
+``position + 100 * action`` with a PD law (k_p 100, k_v 20) over 10 substeps of 0.01 s, and blocks that
+move only while pushed (space damping 0: all velocity is removed every substep, i.e. quasi-static).
+
+Observation (a Dict, GoalEnv style):
+
+- ``observation``: ``obs_type="state"``: float32 (1 + n, 11): the agent row [x, y, 0] then one row per
+  block [x, y, theta] (pixels, radians), each followed by a one-hot of length 8 (slot 0 the agent, slot
+  1 + type index a block; the type is the block's identity). ``obs_type="pixels"``: uint8
+  (1, S, S, 3), the top view with exact flat colours (no anti-aliasing, no contact markers).
+- ``goal``: the goal in the same modality.
+- ``achieved_goal`` / ``desired_goal``: float64 (3n,) block poses (x, y, theta) now / at the goal.
+  ``compute_reward`` on them is the coverage success test, computed from the poses (no rendered image
+  needed): coverage_j = area(block j now AND block j at the goal) / area(block j at the goal), by a
+  400-point quadrature; success when every coverage >= 0.85. (The reference counts pixels of 128 x 128
+  colour masks; the quadrature is that measure without the pixel grid.) The Chamfer distance is taken
+  from 128 x 128 masks, as the reference does.
+"""
+
+from __future__ import annotations
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import pymunk
+from gymnasium import spaces
+
+from hecrl_envs.tetris.shapes import NAMES, SHAPES, Shape, world_polygons
+
+WORLD = 512.0
+AGENT_RADIUS = 15.0
+ACTION_SCALE = 100.0
+KP, KV = 100.0, 20.0
+SUBSTEPS, DT = 10, 0.01
+WALL_CORNERS = ((5, 5), (506, 5), (506, 506), (5, 506))
+WALL_RADIUS = 2.0
+SUCCESS_COVERAGE = 0.85
+METRIC_SIZE = 128  # coverage and Chamfer grid (the reference's 128 px images)
+CHAMFER_NORMALISER = 41.0  # the reference's: the mean Chamfer of random 3-object start/goal pairs
+FEATURES = 11
+ONE_HOT = 8
+MOVED_PX = 3.0  # an interaction: some block moved at least this far (L1, px) in one step
+GRID = 128.0 * np.array([(i, j) for i in (1, 2, 3) for j in (1, 2, 3)], dtype=np.float64)
+REWARD_TYPES = ("sparse", "step", "dense")
+BACKGROUND, AGENT_COLOR, WALL_COLOR = (255, 255, 255), (0, 0, 0), (211, 211, 211)
+
+
+def rasterise(shape: Shape, pose: np.ndarray, size: int = METRIC_SIZE) -> np.ndarray:
+    """Boolean (size, size) mask of ``shape`` at ``pose``: the pixels whose centres lie inside a part.
+
+    Pixel-centre sampling keeps the mask's area equal to the polygon's (unlike edge-inclusive fills);
+    rendered images colour exactly these pixels, so masks taken by colour equal these."""
+    mask = np.zeros((size, size), dtype=bool)
+    scale = size / WORLD
+    for polygon in world_polygons(shape, pose):
+        v = polygon * scale
+        lo = np.clip(np.floor(v.min(axis=0)).astype(int), 0, size)
+        hi = np.clip(np.ceil(v.max(axis=0)).astype(int), 0, size)
+        if np.any(hi <= lo):
+            continue
+        x, y = np.meshgrid(np.arange(lo[0], hi[0]) + 0.5, np.arange(lo[1], hi[1]) + 0.5)
+        edges = np.roll(v, -1, axis=0) - v
+        cross = edges[:, 0, None, None] * (y - v[:, 1, None, None]) - edges[:, 1, None, None] * (
+            x - v[:, 0, None, None]
+        )
+        inside = np.all(cross >= 0, axis=0) | np.all(cross <= 0, axis=0)  # convex: one side of every edge
+        mask[lo[1] : hi[1], lo[0] : hi[0]] |= inside
+    return mask
+
+
+def coverage(shapes: list[Shape], achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
+    """Per-block coverage (..., n): the fraction of block j's goal area that block j now covers, for
+    poses ``achieved`` and ``desired`` of shape (..., 3n). Computed from the poses alone: a fixed grid of
+    points inside each block at its goal pose is mapped into the block's current frame and tested
+    against its rectangles (400 points per block), vectorised over the batch."""
+    n = len(shapes)
+    a = np.asarray(achieved, dtype=np.float64)
+    d = np.asarray(desired, dtype=np.float64)
+    batch = np.broadcast_shapes(a.shape, d.shape)[:-1]
+    a = np.broadcast_to(a, (*batch, 3 * n)).reshape(-1, n, 3)
+    d = np.broadcast_to(d, (*batch, 3 * n)).reshape(-1, n, 3)
+    out = np.empty(a.shape[:2])
+    for j, shape in enumerate(shapes):
+        px, py = _POINTS[shape.name].T
+        c, s = np.cos(d[:, j, 2:3]), np.sin(d[:, j, 2:3])
+        wx = c * px - s * py + d[:, j, 0:1] - a[:, j, 0:1]  # goal points, relative to the block now
+        wy = s * px + c * py + d[:, j, 1:2] - a[:, j, 1:2]
+        c, s = np.cos(a[:, j, 2:3]), np.sin(a[:, j, 2:3])
+        u, v = c * wx + s * wy, -s * wx + c * wy  # in the block's current local frame
+        inside = np.zeros(u.shape, dtype=bool)
+        for x0, x1, y0, y1 in shape.boxes():
+            inside |= (u >= x0) & (u <= x1) & (v >= y0) & (v <= y1)
+        out[:, j] = inside.mean(axis=1)
+    return out.reshape(*batch, n)
+
+
+_POINTS = {name: shape.sample_points() for name, shape in SHAPES.items()}
+
+
+def chamfer(now: list[np.ndarray], goal: list[np.ndarray]) -> float:
+    """Mean over blocks of the symmetric mean nearest-pixel distance between masks, / 41 (the reference's
+    normaliser); an empty mask counts as the image diagonal."""
+    total = []
+    for a, b in zip(now, goal, strict=True):
+        pa, pb = np.argwhere(a).astype(np.float64), np.argwhere(b).astype(np.float64)
+        if len(pa) == 0 or len(pb) == 0:
+            total.append(np.hypot(*a.shape))
+            continue
+        d = np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1))
+        total.append((d.min(axis=1).mean() + d.min(axis=0).mean()) / 2)
+    return float(np.mean(total) / CHAMFER_NORMALISER)
+
+
+class PushTetrisEnv(gym.Env):
+    """Push 1-7 distinct Tetris blocks to their goal poses; see the module docstring."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        num_objects: int = 3,
+        object_types: tuple[str, ...] | list[str] | None = None,
+        obs_type: str = "state",
+        reward_type: str = "sparse",
+        image_size: int = 128,
+        reference_cog: bool = False,
+        goal_observation: bool = True,
+        render_mode: str | None = None,
+    ):
+        if not isinstance(num_objects, (int, np.integer)) or not 1 <= num_objects <= len(NAMES):
+            raise ValueError(f"num_objects={num_objects!r} must be an integer in 1..{len(NAMES)}")
+        if object_types is not None:
+            unknown = [t for t in object_types if t not in SHAPES]
+            if unknown:
+                raise ValueError(f"unknown block types {unknown}; the types are {list(NAMES)}")
+            if len(set(object_types)) != len(object_types) or len(object_types) < num_objects:
+                raise ValueError(
+                    f"object_types={list(object_types)} must be at least num_objects={num_objects} "
+                    "distinct types"
+                )
+        if obs_type not in ("state", "pixels"):
+            raise ValueError(f"obs_type={obs_type!r} is not one of ('state', 'pixels')")
+        if reward_type not in REWARD_TYPES:
+            raise ValueError(f"reward_type={reward_type!r} is not one of {REWARD_TYPES}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r}: only 'rgb_array' (or None) is supported")
+        self.num_objects = int(num_objects)
+        self.object_types = tuple(object_types) if object_types is not None else NAMES
+        self.obs_type, self.reward_type = obs_type, reward_type
+        self.image_size, self.reference_cog = image_size, reference_cog
+        self.goal_observation, self.render_mode = goal_observation, render_mode
+        n = self.num_objects
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        if obs_type == "state":
+            obs_space = spaces.Box(-np.inf, np.inf, shape=(1 + n, FEATURES), dtype=np.float32)
+        else:
+            obs_space = spaces.Box(0, 255, shape=(1, image_size, image_size, 3), dtype=np.uint8)
+        pose_space = spaces.Box(-np.inf, np.inf, shape=(3 * n,), dtype=np.float64)
+        entries = {"observation": obs_space, "achieved_goal": pose_space, "desired_goal": pose_space}
+        if goal_observation:
+            entries["goal"] = obs_space
+        self.observation_space = spaces.Dict(entries)
+        self.shapes: list[Shape] = [SHAPES[t] for t in self.object_types[:n]]
+        self.goal_poses = np.zeros((n, 3))
+        self.goal_agent = np.zeros(2)
+        self._goal_masks: list[np.ndarray] = []
+        self._goal_obs = None
+        self._build_space()
+
+    # ----- physics -----
+    def _build_space(self) -> None:
+        space = pymunk.Space()
+        space.gravity = (0.0, 0.0)
+        space.damping = 0.0  # every substep removes all velocity: blocks move only while pushed
+        for a, b in zip(WALL_CORNERS, WALL_CORNERS[1:] + WALL_CORNERS[:1], strict=True):
+            space.add(pymunk.Segment(space.static_body, a, b, WALL_RADIUS))
+        self.agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        space.add(self.agent, pymunk.Circle(self.agent, AGENT_RADIUS))
+        self.blocks = []
+        for shape in self.shapes:
+            moment = sum(
+                pymunk.moment_for_poly(1.0 / len(shape.polygons), p.tolist()) for p in shape.polygons
+            )
+            body = pymunk.Body(1.0, moment)
+            cog = shape.reference_cog() if self.reference_cog else shape.centroid()
+            body.center_of_gravity = tuple(cog)
+            space.add(body, *[pymunk.Poly(body, p.tolist()) for p in shape.polygons])
+            self.blocks.append(body)
+        self.space = space
+
+    def _set_state(self, agent_xy: np.ndarray, poses: np.ndarray) -> None:
+        self.agent.position = tuple(agent_xy)
+        self.agent.velocity = (0.0, 0.0)
+        for body, pose in zip(self.blocks, poses, strict=True):
+            body.angle = float(pose[2])  # angle first: position is the local origin's world location
+            body.position = (float(pose[0]), float(pose[1]))
+            body.velocity, body.angular_velocity = (0.0, 0.0), 0.0
+        self.space.reindex_shapes_for_body(self.agent)
+        for body in self.blocks:
+            self.space.reindex_shapes_for_body(body)
+        self.space.step(DT)  # let the state take effect (separates rare overlaps)
+
+    @property
+    def block_poses(self) -> np.ndarray:
+        return np.array([[b.position.x, b.position.y, b.angle] for b in self.blocks])
+
+    @property
+    def agent_position(self) -> np.ndarray:
+        return np.array(self.agent.position)
+
+    # ----- observations -----
+    def _state(self) -> np.ndarray:
+        state = np.zeros((1 + self.num_objects, FEATURES), dtype=np.float32)
+        state[0, :2] = self.agent_position
+        state[0, 3] = 1.0
+        state[1:, :3] = self.block_poses
+        for j, shape in enumerate(self.shapes):
+            state[1 + j, 3 + 1 + shape.index] = 1.0
+        return state
+
+    def render_image(self, size: int | None = None, agent_xy=None, poses=None) -> np.ndarray:
+        """The top view (size, size, 3) uint8 of the current state (or of ``agent_xy`` / ``poses``)."""
+        size = self.image_size if size is None else size
+        canvas = np.full((size, size, 3), BACKGROUND, dtype=np.uint8)
+        scale = size / WORLD
+        corners = np.round(np.array(WALL_CORNERS) * scale).astype(np.int32)
+        cv2.polylines(canvas, [corners], True, WALL_COLOR, max(1, round(2 * WALL_RADIUS * scale)))
+        poses = self.block_poses if poses is None else poses
+        for shape, pose in zip(self.shapes, poses, strict=True):
+            canvas[rasterise(shape, pose, size)] = shape.color
+        agent = self.agent_position if agent_xy is None else agent_xy
+        center = tuple(int(v) for v in np.round(agent * scale))
+        cv2.circle(canvas, center, max(1, round(AGENT_RADIUS * scale)), AGENT_COLOR, -1, lineType=cv2.LINE_8)
+        return canvas
+
+    def _observe(self) -> np.ndarray:
+        return self._state() if self.obs_type == "state" else self.render_image()[None]
+
+    def _obs(self) -> dict:
+        obs = {
+            "observation": self._observe(),
+            "achieved_goal": self.block_poses.ravel(),
+            "desired_goal": self.goal_poses.ravel().copy(),
+        }
+        if self.goal_observation:
+            obs["goal"] = self._goal_obs.copy()  # a fresh array every call (callers may keep them)
+        return obs
+
+    # ----- task -----
+    def compute_reward(self, achieved_goal, desired_goal, info=None) -> np.ndarray:
+        """The reward of ``reward_type`` from block poses; vectorised over leading axes."""
+        cov = coverage(self.shapes, achieved_goal, desired_goal)
+        return self._reward(cov)
+
+    def _reward(self, cov: np.ndarray):
+        passed = cov >= SUCCESS_COVERAGE
+        if self.reward_type == "sparse":
+            return np.where(passed.all(axis=-1), 0.0, -1.0)
+        if self.reward_type == "step":
+            return -(1.0 - passed.mean(axis=-1))
+        return cov.mean(axis=-1) - 1.0
+
+    def compute_terminated(self, achieved_goal, desired_goal, info=None):
+        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
+
+    def compute_truncated(self, achieved_goal, desired_goal, info=None):
+        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
+
+    def _info(self, moved: bool) -> dict:
+        poses = self.block_poses
+        masks = [rasterise(s, p) for s, p in zip(self.shapes, poses, strict=True)]
+        cov = coverage(self.shapes, poses.ravel(), self.goal_poses.ravel())
+        passed = cov >= SUCCESS_COVERAGE
+        return {
+            "coverage": cov,
+            "final_coverage": float(cov.mean()),
+            "is_success": bool(passed.all()),
+            "success_fraction": float(passed.mean()),
+            "chamfer": chamfer(masks, self._goal_masks),
+            "was_agent_object_interaction": moved,
+            "object_types": [s.name for s in self.shapes],
+        }
+
+    # ----- gym API -----
+    def _sample(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        points = GRID[rng.permutation(len(GRID))[: 1 + self.num_objects]]
+        angles = rng.uniform(0.0, 2 * np.pi, self.num_objects)
+        return points[0], np.column_stack([points[1:], angles])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; Push-Tetris takes none")
+        rng = self.np_random
+        order = rng.permutation(len(self.object_types))[: self.num_objects]
+        self.shapes = [SHAPES[self.object_types[k]] for k in order]
+        self._build_space()
+        self.goal_agent, self.goal_poses = self._sample(rng)
+        self._set_state(self.goal_agent, self.goal_poses)
+        self.goal_poses = self.block_poses  # after the settling step
+        self._goal_masks = [rasterise(s, p) for s, p in zip(self.shapes, self.goal_poses, strict=True)]
+        self._goal_obs = self._observe()
+        goal_frame = self.render_image() if self.render_mode == "rgb_array" else None
+        self._set_state(*self._sample(rng))
+        info = self._info(moved=False)
+        if goal_frame is not None:
+            info["goal_frame"] = goal_frame
+        return self._obs(), info
+
+    def check_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(
+                f"action has shape {a.shape}; expected (2,): a relative pusher target in [-1, 1]^2"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action {a} contains NaN or inf")
+        if np.any(np.abs(a) > 1.0 + 1e-6):
+            raise ValueError(f"action {a} is outside [-1, 1]; clip it before stepping")
+        return a
+
+    def step(self, action):
+        a = self.check_action(action)
+        before = self.block_poses
+        target = np.clip(self.agent_position + ACTION_SCALE * a, 0.0, WORLD)
+        for _ in range(SUBSTEPS):
+            p, v = self.agent_position, np.array(self.agent.velocity)
+            v = v + (KP * (target - p) - KV * v) * DT
+            self.agent.velocity = tuple(v)
+            self.space.step(DT)
+        moved = bool(np.any(np.abs(self.block_poses[:, :2] - before[:, :2]).sum(axis=1) >= MOVED_PX))
+        info = self._info(moved)
+        reward = float(self._reward(info["coverage"]))
+        return self._obs(), reward, False, False, info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array' to gym.make")
+            return None
+        return self.render_image()
+
+    def scripted_policy(self, rng: np.random.Generator | int | None = None, **settings):
+        """The reference's "constrained random" data-collection policy for this env."""
+        from hecrl_envs.tetris.collector import ConstrainedRandomPolicy
+
+        return ConstrainedRandomPolicy(self, rng, **settings)

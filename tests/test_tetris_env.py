@@ -1,0 +1,151 @@
+"""Push-Tetris: API, determinism, coverage and success, quasi-static pushing, exact colours, errors."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import hecrl_envs  # noqa: F401
+from hecrl_envs.tetris.env import PushTetrisEnv, coverage, rasterise
+from hecrl_envs.tetris.shapes import NAMES, SHAPES, world_polygons
+
+
+@pytest.mark.parametrize("n", range(1, 8))
+def test_check_env_both_modalities(n):
+    for obs_type in ("state", "pixels"):
+        env = gym.make(f"HECRL/Push-Tetris-{n}-v0", obs_type=obs_type)
+        check_env(env.unwrapped, skip_render_check=True)
+        obs, _ = env.reset(seed=0)
+        expected = (1 + n, 11) if obs_type == "state" else (1, 128, 128, 3)
+        assert obs["observation"].shape == expected and obs["goal"].shape == expected
+        assert obs["achieved_goal"].shape == obs["desired_goal"].shape == (3 * n,)
+
+
+def test_registered_limits():
+    limits = [gym.spec(f"HECRL/Push-Tetris-{n}-v0").max_episode_steps for n in range(1, 8)]
+    assert limits == [500, 800, 1000, 1200, 1500, 2000, 2000]
+
+
+def _rollout(seed, steps=30):
+    env = PushTetrisEnv(3)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = [obs["observation"], obs["goal"]]
+    for _ in range(steps):
+        obs, *_ = env.step(rng.uniform(-1, 1, 2))
+        out.append(obs["observation"])
+    return np.stack([o for o in out])
+
+
+def test_seed_determines_the_episode():
+    np.testing.assert_array_equal(_rollout(3), _rollout(3))
+    assert not np.array_equal(_rollout(3), _rollout(4))
+
+
+def test_goal_state_covers_and_rotation_breaks_it():
+    env = PushTetrisEnv(3, object_types=("L", "O", "T"))
+    env.reset(seed=1)
+    env._set_state(env.goal_agent, env.goal_poses)
+    obs = env._obs()
+    assert env.compute_reward(obs["achieved_goal"], obs["desired_goal"]) == 0.0
+    info = env._info(moved=False)
+    assert info["is_success"] and np.allclose(info["coverage"], 1.0) and info["chamfer"] == 0.0
+    shapes = env.shapes
+    goal = env.goal_poses.copy()
+    for j, shape in enumerate(shapes):
+        turned = goal.copy()
+        turned[j, 2] += np.pi / 2
+        cov = coverage(shapes, turned.ravel(), goal.ravel())[j]
+        if shape.name == "O":
+            assert cov > 0.97  # a square turned 90 degrees is itself
+        else:
+            assert cov < 0.85, (shape.name, cov)
+    # vectorised over a batch of pose pairs
+    batch = np.stack([goal.ravel(), goal.ravel() + 40.0])
+    np.testing.assert_array_equal(env.compute_reward(batch, np.stack([goal.ravel()] * 2)), [0.0, -1.0])
+
+
+def _single(name, block_xy, agent_xy, angle=0.0):
+    env = PushTetrisEnv(1, object_types=(name,))
+    env.reset(seed=0)
+    env._set_state(np.array(agent_xy, float), np.array([[*block_xy, angle]], float))
+    return env
+
+
+def test_a_straight_push_moves_the_block_forward_and_walls_stop_it():
+    env = _single("O", (250, 256), (180, 256))
+    start = env.block_poses[0].copy()
+    for _ in range(5):
+        env.step(np.array([0.5, 0.0]))
+    moved = env.block_poses[0] - start
+    assert moved[0] > 20 and abs(moved[1]) < 2 and abs(moved[2]) < 0.05
+    for _ in range(60):  # keep pushing into the right wall
+        env.step(np.array([1.0, 0.0]))
+    vertices = np.concatenate(world_polygons(env.shapes[0], env.block_poses[0]))
+    assert vertices[:, 0].max() <= 506 + 1.0 and env.block_poses[0, 0] > 400
+
+
+def test_blocks_never_move_without_contact():
+    env = _single("T", (380, 380), (100, 100), angle=0.7)
+    start = env.block_poses.copy()
+    rng = np.random.default_rng(0)
+    for _ in range(30):  # the pusher wanders in the far corner
+        target = rng.uniform(60, 160, 2)
+        env.step(np.clip((target - env.agent_position) / 100, -1, 1))
+    np.testing.assert_allclose(env.block_poses, start, atol=1e-9)
+    env = _single("I", (256, 256), (226, 256))  # touching, then pushed once, then left alone
+    env.step(np.array([0.3, 0.0]))
+    for _ in range(5):
+        env.step(np.array([-0.5, 0.0]))  # back away (the pusher's momentum may push a little more first)
+    assert np.linalg.norm(env.agent_position - env.block_poses[0, :2]) > 100
+    left_alone = env.block_poses.copy()
+    for _ in range(10):
+        env.step(np.zeros(2))  # no contact: no drift, no spin
+    np.testing.assert_allclose(env.block_poses, left_alone, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_rendered_colour_is_exact_and_masks_match_the_polygon_area(name):
+    env = _single(name, (256, 256), (60, 60), angle=0.3)
+    image = env.render_image()
+    color = np.array(SHAPES[name].color)
+    mask = np.all(image == color, axis=-1)
+    area = SHAPES[name].area() * (128 / 512) ** 2  # 225 px at 128 x 128
+    assert abs(mask.sum() - area) / area < 0.05, (mask.sum(), area)
+    assert np.array_equal(mask, rasterise(SHAPES[name], env.block_poses[0]))
+    colours = {tuple(c) for c in image.reshape(-1, 3)}
+    assert colours <= {tuple(color), (255, 255, 255), (0, 0, 0), (211, 211, 211)}  # flat: no blending
+
+
+def test_collector_pushes_blocks_and_is_reproducible():
+    def run(seed):
+        env = gym.make("HECRL/Push-Tetris-3-v0")
+        obs, _ = env.reset(seed=seed)
+        policy = env.unwrapped.scripted_policy(seed)
+        policy.reset()
+        moved, poses = 0, []
+        for _ in range(200):
+            obs, _, _, _, info = env.step(policy(obs))
+            moved += info["was_agent_object_interaction"]
+            poses.append(obs["achieved_goal"])
+        return moved / 200, np.array(poses)
+
+    rate, poses = run(0)
+    assert 0.05 < rate < 0.8
+    np.testing.assert_array_equal(poses, run(0)[1])
+
+
+def test_bad_input_is_refused_clearly():
+    for n in (0, 8):
+        with pytest.raises(ValueError, match=rf"num_objects={n} must be an integer in 1..7"):
+            PushTetrisEnv(n)
+    with pytest.raises(ValueError, match=r"unknown block types \['Q'\]"):
+        PushTetrisEnv(1, object_types=("Q",))
+    env = PushTetrisEnv(2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="outside"):
+        env.step(np.array([2.0, 0.0]))
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(options={"task_id": 1})
