@@ -149,3 +149,21 @@ def test_bad_input_is_refused_clearly():
         env.step(np.array([2.0, 0.0]))
     with pytest.raises(ValueError, match="unknown reset options"):
         env.reset(options={"task_id": 1})
+
+
+def test_chamfer_equals_the_brute_force_definition():
+    from hecrl_envs.tetris.env import chamfer, distance_to
+
+    rng = np.random.default_rng(0)
+    shapes = [SHAPES[n] for n in ("S", "J", "T")]
+    now = [rasterise(s, np.array([*rng.uniform(80, 430, 2), rng.uniform(0, 6)])) for s in shapes]
+    goal = [rasterise(s, np.array([*rng.uniform(80, 430, 2), rng.uniform(0, 6)])) for s in shapes]
+    brute = []
+    for a, b in zip(now, goal):
+        pa, pb = np.argwhere(a), np.argwhere(b)
+        d = np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1))
+        brute.append((d.min(axis=1).mean() + d.min(axis=0).mean()) / 2)
+    got = chamfer(now, [distance_to(g) for g in goal], goal)
+    assert got == pytest.approx(np.mean(brute) / 41, rel=1e-5)
+    empty = [np.zeros_like(now[0])] + now[1:]
+    assert chamfer(empty, [distance_to(g) for g in goal], goal) > got

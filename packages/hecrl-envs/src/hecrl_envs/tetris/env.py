@@ -27,7 +27,7 @@ import numpy as np
 import pymunk
 from gymnasium import spaces
 
-from hecrl_envs.tetris.shapes import NAMES, SHAPES, Shape, world_polygons
+from hecrl_envs.tetris.shapes import NAMES, SHAPES, Shape
 
 WORLD = 512.0
 AGENT_RADIUS = 15.0
@@ -54,19 +54,21 @@ def rasterise(shape: Shape, pose: np.ndarray, size: int = METRIC_SIZE) -> np.nda
     rendered images colour exactly these pixels, so masks taken by colour equal these."""
     mask = np.zeros((size, size), dtype=bool)
     scale = size / WORLD
-    for polygon in world_polygons(shape, pose):
-        v = polygon * scale
-        lo = np.clip(np.floor(v.min(axis=0)).astype(int), 0, size)
-        hi = np.clip(np.ceil(v.max(axis=0)).astype(int), 0, size)
-        if np.any(hi <= lo):
-            continue
-        x, y = np.meshgrid(np.arange(lo[0], hi[0]) + 0.5, np.arange(lo[1], hi[1]) + 0.5)
-        edges = np.roll(v, -1, axis=0) - v
-        cross = edges[:, 0, None, None] * (y - v[:, 1, None, None]) - edges[:, 1, None, None] * (
-            x - v[:, 0, None, None]
-        )
-        inside = np.all(cross >= 0, axis=0) | np.all(cross <= 0, axis=0)  # convex: one side of every edge
-        mask[lo[1] : hi[1], lo[0] : hi[0]] |= inside
+    reach = _REACH[shape.name] * scale + 1.0
+    cx, cy = pose[0] * scale, pose[1] * scale
+    x0, x1 = max(int(cx - reach), 0), min(int(cx + reach) + 2, size)
+    y0, y1 = max(int(cy - reach), 0), min(int(cy + reach) + 2, size)
+    if x1 <= x0 or y1 <= y0:
+        return mask
+    dx = (np.arange(x0, x1) + 0.5) / scale - pose[0]  # pixel centres relative to the block, world px
+    dy = (np.arange(y0, y1) + 0.5) / scale - pose[1]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    u = c * dx[None, :] + s * dy[:, None]  # in the block's local frame
+    v = -s * dx[None, :] + c * dy[:, None]
+    inside = np.zeros(u.shape, dtype=bool)
+    for bx0, bx1, by0, by1 in _BOXES[shape.name]:
+        inside |= (u >= bx0) & (u <= bx1) & (v >= by0) & (v <= by1)
+    mask[y0:y1, x0:x1] = inside
     return mask
 
 
@@ -97,19 +99,32 @@ def coverage(shapes: list[Shape], achieved: np.ndarray, desired: np.ndarray) -> 
 
 
 _POINTS = {name: shape.sample_points() for name, shape in SHAPES.items()}
+_BOXES = {name: shape.boxes() for name, shape in SHAPES.items()}
+_REACH = {
+    name: max(float(np.linalg.norm(p, axis=1).max()) for p in shape.polygons)
+    for name, shape in SHAPES.items()
+}
 
 
-def chamfer(now: list[np.ndarray], goal: list[np.ndarray]) -> float:
-    """Mean over blocks of the symmetric mean nearest-pixel distance between masks, / 41 (the reference's
-    normaliser); an empty mask counts as the image diagonal."""
+def distance_to(mask: np.ndarray) -> np.ndarray:
+    """Euclidean distance (pixels) from every pixel to the nearest pixel of ``mask``."""
+    return cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+
+
+def chamfer(now: list[np.ndarray], goal_distances: list[np.ndarray], goal: list[np.ndarray]) -> float:
+    """Mean over blocks of the symmetric mean nearest-pixel distance between the masks now and at the
+    goal, / 41 (the reference's normaliser); an empty mask counts as the image diagonal. ``goal_distances``
+    are ``distance_to`` of the goal masks (fixed per episode)."""
     total = []
-    for a, b in zip(now, goal, strict=True):
-        pa, pb = np.argwhere(a).astype(np.float64), np.argwhere(b).astype(np.float64)
-        if len(pa) == 0 or len(pb) == 0:
-            total.append(np.hypot(*a.shape))
+    for a, goal_distance, b in zip(now, goal_distances, goal, strict=True):
+        if not a.any() or not b.any():
+            total.append(float(np.hypot(*a.shape)))
             continue
-        d = np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1))
-        total.append((d.min(axis=1).mean() + d.min(axis=0).mean()) / 2)
+        # goal -> now: a distance transform of ``a`` over the bounding box of both masks is exact
+        # (every pixel of ``a`` is inside it) and much cheaper than over the whole image
+        rows, cols = np.nonzero(a | b)
+        box = (slice(rows.min(), rows.max() + 1), slice(cols.min(), cols.max() + 1))
+        total.append((goal_distance[a].mean() + distance_to(a[box])[b[box]].mean()) / 2)
     return float(np.mean(total) / CHAMFER_NORMALISER)
 
 
@@ -166,6 +181,7 @@ class PushTetrisEnv(gym.Env):
         self.goal_poses = np.zeros((n, 3))
         self.goal_agent = np.zeros(2)
         self._goal_masks: list[np.ndarray] = []
+        self._goal_distances: list[np.ndarray] = []
         self._goal_obs = None
         self._build_space()
 
@@ -278,7 +294,7 @@ class PushTetrisEnv(gym.Env):
             "final_coverage": float(cov.mean()),
             "is_success": bool(passed.all()),
             "success_fraction": float(passed.mean()),
-            "chamfer": chamfer(masks, self._goal_masks),
+            "chamfer": chamfer(masks, self._goal_distances, self._goal_masks),
             "was_agent_object_interaction": moved,
             "object_types": [s.name for s in self.shapes],
         }
@@ -301,6 +317,7 @@ class PushTetrisEnv(gym.Env):
         self._set_state(self.goal_agent, self.goal_poses)
         self.goal_poses = self.block_poses  # after the settling step
         self._goal_masks = [rasterise(s, p) for s, p in zip(self.shapes, self.goal_poses, strict=True)]
+        self._goal_distances = [distance_to(m) for m in self._goal_masks]
         self._goal_obs = self._observe()
         goal_frame = self.render_image() if self.render_mode == "rgb_array" else None
         self._set_state(*self._sample(rng))
