@@ -47,6 +47,25 @@ def ours(steps: int) -> dict:
     return out
 
 
+def interaction_rate(episodes: int) -> float:
+    """Fraction of steps in which the collector moved some block (>= 3 px), 3 objects, 400-step episodes."""
+    import gymnasium as gym
+
+    import hecrl_envs  # noqa: F401
+
+    env = gym.make("HECRL/Push-Tetris-3-v0")
+    moved = total = 0
+    for k in range(episodes):
+        obs, _ = env.reset(seed=k)
+        policy = env.unwrapped.scripted_policy(k)
+        policy.reset()
+        for _ in range(policy.episode_length):
+            obs, _, _, _, info = env.step(policy(obs))
+            moved += info["was_agent_object_interaction"]
+            total += 1
+    return moved / total
+
+
 def peer(steps: int) -> dict:
     import gym_pusht  # noqa: F401
     import gymnasium as gym
@@ -97,6 +116,10 @@ def main() -> None:
     ours_px = results["Push-Tetris-3 (ours)"]["pixels"]
     peers = [r["pixels"] for name, r in results.items() if "ours" not in name]
     verdict = f"ours / peer, pixels: {ours_px / peers[0]:.2f} (target > 1)" if peers else "peer not measured"
+    episodes = 3 if args.quick else 20
+    interaction = interaction_rate(episodes)
+    rows.append("")
+    rows.append(f"Collector interaction rate (3 objects, {episodes} episodes x 400 steps): {interaction:.3f}")
     table = "\n".join(rows)
     print(table)
     print(verdict)

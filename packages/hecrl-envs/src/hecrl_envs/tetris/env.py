@@ -141,6 +141,7 @@ class PushTetrisEnv(gym.Env):
         reward_type: str = "sparse",
         image_size: int = 128,
         reference_cog: bool = False,
+        friction: float = 0.0,
         goal_observation: bool = True,
         render_mode: str | None = None,
     ):
@@ -164,7 +165,9 @@ class PushTetrisEnv(gym.Env):
         self.num_objects = int(num_objects)
         self.object_types = tuple(object_types) if object_types is not None else NAMES
         self.obs_type, self.reward_type = obs_type, reward_type
-        self.image_size, self.reference_cog = image_size, reference_cog
+        if friction < 0:
+            raise ValueError(f"friction={friction} must be >= 0")
+        self.image_size, self.reference_cog, self.friction = image_size, reference_cog, float(friction)
         self.goal_observation, self.render_mode = goal_observation, render_mode
         n = self.num_objects
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
@@ -202,7 +205,10 @@ class PushTetrisEnv(gym.Env):
             body = pymunk.Body(1.0, moment)
             cog = shape.reference_cog() if self.reference_cog else shape.centroid()
             body.center_of_gravity = tuple(cog)
-            space.add(body, *[pymunk.Poly(body, p.tolist()) for p in shape.polygons])
+            parts = [pymunk.Poly(body, p.tolist()) for p in shape.polygons]
+            for part in parts:
+                part.friction = self.friction  # 0: the reference sets friction on bodies, a no-op in pymunk
+            space.add(body, *parts)
             self.blocks.append(body)
         self.space = space
 
