@@ -159,7 +159,7 @@ def test_chamfer_equals_the_brute_force_definition():
     now = [rasterise(s, np.array([*rng.uniform(80, 430, 2), rng.uniform(0, 6)])) for s in shapes]
     goal = [rasterise(s, np.array([*rng.uniform(80, 430, 2), rng.uniform(0, 6)])) for s in shapes]
     brute = []
-    for a, b in zip(now, goal):
+    for a, b in zip(now, goal, strict=True):
         pa, pb = np.argwhere(a), np.argwhere(b)
         d = np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1))
         brute.append((d.min(axis=1).mean() + d.min(axis=0).mean()) / 2)
