@@ -167,3 +167,13 @@ def test_chamfer_equals_the_brute_force_definition():
     assert got == pytest.approx(np.mean(brute) / 41, rel=1e-5)
     empty = [np.zeros_like(now[0])] + now[1:]
     assert chamfer(empty, [distance_to(g) for g in goal], goal) > got
+
+
+def test_drawn_polygons_are_the_physics_polygons():
+    env = PushTetrisEnv(7)
+    env.reset(seed=5)
+    for body, shape, pose in zip(env.blocks, env.shapes, env.block_poses, strict=True):
+        physics = [np.array([body.local_to_world(v) for v in s.get_vertices()]) for s in body.shapes]
+        drawn = world_polygons(shape, pose)
+        for a in physics:
+            assert any(np.allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-6) for b in drawn)
