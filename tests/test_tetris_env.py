@@ -18,7 +18,7 @@ def test_check_env_both_modalities(n):
         obs, _ = env.reset(seed=0)
         expected = (1 + n, 11) if obs_type == "state" else (1, 128, 128, 3)
         assert obs["observation"].shape == expected and obs["goal"].shape == expected
-        assert obs["achieved_goal"].shape == obs["desired_goal"].shape == (3 * n,)
+        assert obs["achieved_goal"].shape == obs["desired_goal"].shape == (4 * n,)  # x, y, theta, type
 
 
 def test_registered_limits():
@@ -50,19 +50,50 @@ def test_goal_state_covers_and_rotation_breaks_it():
     assert env.compute_reward(obs["achieved_goal"], obs["desired_goal"]) == 0.0
     info = env._info(moved=False)
     assert info["is_success"] and np.allclose(info["coverage"], 1.0) and info["chamfer"] == 0.0
-    shapes = env.shapes
     goal = env.goal_poses.copy()
-    for j, shape in enumerate(shapes):
+    for j, shape in enumerate(env.shapes):
         turned = goal.copy()
         turned[j, 2] += np.pi / 2
-        cov = coverage(shapes, turned.ravel(), goal.ravel())[j]
+        cov = coverage(env._goal_vector(turned), env._goal_vector(goal))[j]
         if shape.name == "O":
             assert cov > 0.97  # a square turned 90 degrees is itself
         else:
             assert cov < 0.85, (shape.name, cov)
-    # vectorised over a batch of pose pairs
-    batch = np.stack([goal.ravel(), goal.ravel() + 40.0])
-    np.testing.assert_array_equal(env.compute_reward(batch, np.stack([goal.ravel()] * 2)), [0.0, -1.0])
+    # vectorised over a batch of goal-vector pairs
+    moved = goal.copy()
+    moved[:, :2] += 40.0
+    batch = np.stack([env._goal_vector(goal), env._goal_vector(moved)])
+    np.testing.assert_array_equal(env.compute_reward(batch, env._goal_vector(goal)), [0.0, -1.0])
+
+
+def test_compute_reward_needs_no_env_state():
+    """A dataset relabels rewards on a fresh env whose own block types differ: same answers."""
+    env = PushTetrisEnv(3)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    achieved = np.stack([env._goal_vector(env.goal_poses + rng.normal(0, 8, (3, 3))) for _ in range(16)])
+    desired = env._goal_vector(env.goal_poses)
+    other = PushTetrisEnv(3)
+    other.reset(seed=7)
+    assert [s.name for s in other.shapes] != [s.name for s in env.shapes]
+    np.testing.assert_array_equal(
+        other.compute_reward(achieved, desired), env.compute_reward(achieved, desired)
+    )
+
+
+def test_masks_agree_with_pymunk_geometry():
+    env = PushTetrisEnv(7)
+    env.reset(seed=2)
+    for body, shape, pose in zip(env.blocks, env.shapes, env.block_poses, strict=True):
+        mask = rasterise(shape, pose)
+        rows, cols = np.nonzero(mask)
+        for r, c in zip(rows[::7], cols[::7], strict=True):  # pixel centres, in world px (y down)
+            world = ((c + 0.5) * 4, (r + 0.5) * 4)
+            assert any(s.point_query(world).distance <= 0.5 for s in body.shapes)
+        outside = np.argwhere(~mask)[::97]
+        for r, c in outside:
+            world = ((c + 0.5) * 4, (r + 0.5) * 4)
+            assert all(s.point_query(world).distance >= -0.5 for s in body.shapes)
 
 
 def _single(name, block_xy, agent_xy, angle=0.0):
@@ -173,7 +204,8 @@ def test_drawn_polygons_are_the_physics_polygons():
     env = PushTetrisEnv(7)
     env.reset(seed=5)
     for body, shape, pose in zip(env.blocks, env.shapes, env.block_poses, strict=True):
-        physics = [np.array([body.local_to_world(v) for v in s.get_vertices()]) for s in body.shapes]
-        drawn = world_polygons(shape, pose)
-        for a in physics:
-            assert any(np.allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-6) for b in drawn)
+        physics = [
+            {tuple(np.round(body.local_to_world(v), 6)) for v in s.get_vertices()} for s in body.shapes
+        ]
+        drawn = [{tuple(np.round(v, 6)) for v in polygon} for polygon in world_polygons(shape, pose)]
+        assert sorted(map(sorted, physics)) == sorted(map(sorted, drawn))

@@ -11,12 +11,14 @@ Observation (a Dict, GoalEnv style):
   1 + type index a block; the type is the block's identity). ``obs_type="pixels"``: uint8
   (1, S, S, 3), the top view with exact flat colours (no anti-aliasing, no contact markers).
 - ``goal``: the goal in the same modality.
-- ``achieved_goal`` / ``desired_goal``: float64 (3n,) block poses (x, y, theta) now / at the goal.
+- ``achieved_goal`` / ``desired_goal``: float64 (4n,): per block (x, y, theta, type index) now / at the
+  goal. The type travels with the pose so that ``compute_reward`` needs no env state: a dataset's
+  reward relabelling calls it on a fresh env whose own block types are unrelated.
   ``compute_reward`` on them is the coverage success test, computed from the poses (no rendered image
   needed): coverage_j = area(block j now AND block j at the goal) / area(block j at the goal), by a
-  400-point quadrature; success when every coverage >= 0.85. (The reference counts pixels of 128 x 128
-  colour masks; the quadrature is that measure without the pixel grid.) The Chamfer distance is taken
-  from 128 x 128 masks, as the reference does.
+  400-point quadrature (a 3 px grid in the block's frame); success when every coverage >= 0.85. (The
+  reference counts pixels of 128 x 128 colour masks of rendered images.) The Chamfer distance uses
+  128 x 128 masks rasterised from the poses (no occlusion by the pusher, no outlines).
 """
 
 from __future__ import annotations
@@ -72,29 +74,37 @@ def rasterise(shape: Shape, pose: np.ndarray, size: int = METRIC_SIZE) -> np.nda
     return mask
 
 
-def coverage(shapes: list[Shape], achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
+def coverage(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
     """Per-block coverage (..., n): the fraction of block j's goal area that block j now covers, for
-    poses ``achieved`` and ``desired`` of shape (..., 3n). Computed from the poses alone: a fixed grid of
-    points inside each block at its goal pose is mapped into the block's current frame and tested
-    against its rectangles (400 points per block), vectorised over the batch."""
-    n = len(shapes)
+    goal vectors ``achieved`` and ``desired`` of shape (..., 4n) (x, y, theta, type per block; the
+    types are read from ``desired``). Computed from the poses alone: a fixed grid of points inside each
+    block at its goal pose (a 3 px grid, 400 points per block) is mapped into the block's current frame
+    and tested against its rectangles, vectorised over the batch."""
     a = np.asarray(achieved, dtype=np.float64)
     d = np.asarray(desired, dtype=np.float64)
+    if a.shape[-1] % 4 or d.shape[-1] != a.shape[-1]:
+        raise ValueError(f"goal vectors {a.shape} and {d.shape} must both be (..., 4n): x, y, theta, type")
     batch = np.broadcast_shapes(a.shape, d.shape)[:-1]
-    a = np.broadcast_to(a, (*batch, 3 * n)).reshape(-1, n, 3)
-    d = np.broadcast_to(d, (*batch, 3 * n)).reshape(-1, n, 3)
-    out = np.empty(a.shape[:2])
-    for j, shape in enumerate(shapes):
-        px, py = _POINTS[shape.name].T
-        c, s = np.cos(d[:, j, 2:3]), np.sin(d[:, j, 2:3])
-        wx = c * px - s * py + d[:, j, 0:1] - a[:, j, 0:1]  # goal points, relative to the block now
-        wy = s * px + c * py + d[:, j, 1:2] - a[:, j, 1:2]
-        c, s = np.cos(a[:, j, 2:3]), np.sin(a[:, j, 2:3])
+    n = a.shape[-1] // 4
+    a = np.broadcast_to(a, (*batch, 4 * n)).reshape(-1, 4)  # one row per (sample, block)
+    d = np.broadcast_to(d, (*batch, 4 * n)).reshape(-1, 4)
+    out = np.zeros(len(a))
+    types = np.rint(d[:, 3]).astype(int)
+    for name in NAMES:
+        rows = np.flatnonzero(types == SHAPES[name].index)
+        if not len(rows):
+            continue
+        ar, dr = a[rows], d[rows]
+        px, py = _POINTS[name].T
+        c, s = np.cos(dr[:, 2:3]), np.sin(dr[:, 2:3])
+        wx = c * px - s * py + dr[:, 0:1] - ar[:, 0:1]  # goal points, relative to the block now
+        wy = s * px + c * py + dr[:, 1:2] - ar[:, 1:2]
+        c, s = np.cos(ar[:, 2:3]), np.sin(ar[:, 2:3])
         u, v = c * wx + s * wy, -s * wx + c * wy  # in the block's current local frame
         inside = np.zeros(u.shape, dtype=bool)
-        for x0, x1, y0, y1 in shape.boxes():
+        for x0, x1, y0, y1 in _BOXES[name]:
             inside |= (u >= x0) & (u <= x1) & (v >= y0) & (v <= y1)
-        out[:, j] = inside.mean(axis=1)
+        out[rows] = inside.mean(axis=1)
     return out.reshape(*batch, n)
 
 
@@ -175,7 +185,7 @@ class PushTetrisEnv(gym.Env):
             obs_space = spaces.Box(-np.inf, np.inf, shape=(1 + n, FEATURES), dtype=np.float32)
         else:
             obs_space = spaces.Box(0, 255, shape=(1, image_size, image_size, 3), dtype=np.uint8)
-        pose_space = spaces.Box(-np.inf, np.inf, shape=(3 * n,), dtype=np.float64)
+        pose_space = spaces.Box(-np.inf, np.inf, shape=(4 * n,), dtype=np.float64)
         entries = {"observation": obs_space, "achieved_goal": pose_space, "desired_goal": pose_space}
         if goal_observation:
             entries["goal"] = obs_space
@@ -193,15 +203,17 @@ class PushTetrisEnv(gym.Env):
         space = pymunk.Space()
         space.gravity = (0.0, 0.0)
         space.damping = 0.0  # every substep removes all velocity: blocks move only while pushed
-        for a, b in zip(WALL_CORNERS, WALL_CORNERS[1:] + WALL_CORNERS[:1], strict=True):
-            space.add(pymunk.Segment(space.static_body, a, b, WALL_RADIUS))
+        corners = zip(WALL_CORNERS, WALL_CORNERS[1:] + WALL_CORNERS[:1], strict=True)
+        shapes = [pymunk.Segment(space.static_body, a, b, WALL_RADIUS) for a, b in corners]
         self.agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-        space.add(self.agent, pymunk.Circle(self.agent, AGENT_RADIUS))
+        shapes.append(pymunk.Circle(self.agent, AGENT_RADIUS))
+        for shape in shapes:
+            shape.friction = self.friction  # pymunk multiplies the two shapes' frictions
+        space.add(self.agent, *shapes)
         self.blocks = []
         for shape in self.shapes:
-            moment = sum(
-                pymunk.moment_for_poly(1.0 / len(shape.polygons), p.tolist()) for p in shape.polygons
-            )
+            # the reference's moment: moment_for_poly(mass 1) per part about the local origin, summed
+            moment = sum(pymunk.moment_for_poly(1.0, p.tolist()) for p in shape.polygons)
             body = pymunk.Body(1.0, moment)
             cog = shape.reference_cog() if self.reference_cog else shape.centroid()
             body.center_of_gravity = tuple(cog)
@@ -253,8 +265,9 @@ class PushTetrisEnv(gym.Env):
         for shape, pose in zip(self.shapes, poses, strict=True):
             canvas[rasterise(shape, pose, size)] = shape.color
         agent = self.agent_position if agent_xy is None else agent_xy
-        center = tuple(int(v) for v in np.round(agent * scale))
-        cv2.circle(canvas, center, max(1, round(AGENT_RADIUS * scale)), AGENT_COLOR, -1, lineType=cv2.LINE_8)
+        centres = (np.arange(size) + 0.5) / scale  # pixel centres in world px, as ``rasterise``
+        disc = (centres[None, :] - agent[0]) ** 2 + (centres[:, None] - agent[1]) ** 2 <= AGENT_RADIUS**2
+        canvas[disc] = AGENT_COLOR
         return canvas
 
     def _observe(self) -> np.ndarray:
@@ -263,17 +276,21 @@ class PushTetrisEnv(gym.Env):
     def _obs(self) -> dict:
         obs = {
             "observation": self._observe(),
-            "achieved_goal": self.block_poses.ravel(),
-            "desired_goal": self.goal_poses.ravel().copy(),
+            "achieved_goal": self._goal_vector(self.block_poses),
+            "desired_goal": self._goal_vector(self.goal_poses),
         }
         if self.goal_observation:
             obs["goal"] = self._goal_obs.copy()  # a fresh array every call (callers may keep them)
         return obs
 
     # ----- task -----
+    def _goal_vector(self, poses: np.ndarray) -> np.ndarray:
+        types = np.array([s.index for s in self.shapes], dtype=np.float64)
+        return np.column_stack([poses, types]).ravel()
+
     def compute_reward(self, achieved_goal, desired_goal, info=None) -> np.ndarray:
-        """The reward of ``reward_type`` from block poses; vectorised over leading axes."""
-        cov = coverage(self.shapes, achieved_goal, desired_goal)
+        """The reward of ``reward_type`` from goal vectors (poses and types); vectorised over leading axes."""
+        cov = coverage(achieved_goal, desired_goal)
         return self._reward(cov)
 
     def _reward(self, cov: np.ndarray):
@@ -293,7 +310,7 @@ class PushTetrisEnv(gym.Env):
     def _info(self, moved: bool) -> dict:
         poses = self.block_poses
         masks = [rasterise(s, p) for s, p in zip(self.shapes, poses, strict=True)]
-        cov = coverage(self.shapes, poses.ravel(), self.goal_poses.ravel())
+        cov = coverage(self._goal_vector(poses), self._goal_vector(self.goal_poses))
         passed = cov >= SUCCESS_COVERAGE
         return {
             "coverage": cov,
@@ -345,7 +362,7 @@ class PushTetrisEnv(gym.Env):
         return a
 
     def step(self, action):
-        a = self.check_action(action)
+        a = np.zeros(2) if action is None else self.check_action(action)  # None: the pusher holds still
         before = self.block_poses
         target = np.clip(self.agent_position + ACTION_SCALE * a, 0.0, WORLD)
         for _ in range(SUBSTEPS):
