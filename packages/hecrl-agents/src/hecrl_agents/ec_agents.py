@@ -318,7 +318,6 @@ def combine(agent: ECIQL, subgoal_source: ECSGIQL, test_time: dict | None = None
             "subgoals of one would be meaningless to the other"
         )
     config = dataclasses.replace(subgoal_source.sgiql, train_agent=True, **(test_time or {}))
-    eit = dataclasses.replace(agent.eit, views=subgoal_source.eit.views)
     if agent.eit.views != subgoal_source.eit.views:
         raise ValueError(f"views differ: agent {agent.eit.views}, subgoal model {subgoal_source.eit.views}")
     combined = ECSGIQL(
@@ -326,7 +325,7 @@ def combine(agent: ECIQL, subgoal_source: ECSGIQL, test_time: dict | None = None
         agent.action_dim,
         ObsNormalizer(agent.normalizer.mean.cpu(), agent.normalizer.var.cpu()),
         agent.config,
-        eit=eit,
+        eit=agent.eit,
         sgiql=config,
     )
     if config.generator == "awr":  # the AWR model is built from the EIT sizes: take the source's
