@@ -31,6 +31,7 @@ from hecrl_data.envs import make_env, qualified_env_id
 from hecrl_data.episode_file import FORMAT_VERSION, DatasetError, write_episode
 
 SPLIT_IDS = {"train": 0, "val": 1}
+MAX_ATTEMPTS = 10  # tries per episode when the policy's health check rejects it
 
 
 @dataclass
@@ -61,8 +62,10 @@ class CollectConfig:
     """Settings for the scripted policy, e.g. --policy-kwargs p_random_action 0.05."""
 
 
-def episode_seeds(seed: int, split: str, index: int) -> tuple[int, int]:
-    env_seed, policy_seed = np.random.SeedSequence([seed, SPLIT_IDS[split], index]).generate_state(2)
+def episode_seeds(seed: int, split: str, index: int, attempt: int = 0) -> tuple[int, int]:
+    """(env seed, policy seed) of an episode; a retried episode (``attempt`` > 0) gets fresh ones."""
+    entropy = [seed, SPLIT_IDS[split], index] + ([attempt] if attempt else [])
+    env_seed, policy_seed = np.random.SeedSequence(entropy).generate_state(2)
     return int(env_seed), int(policy_seed)
 
 
@@ -125,15 +128,25 @@ def _init_worker(
     _WORKER.update(env=env, steps=steps, policy_kwargs=policy_kwargs, root=Path(root), seed=seed)
 
 
-def _collect_one(task: tuple[str, int]) -> tuple[str, int, int, dict]:
+def _collect_one(task: tuple[str, int]) -> tuple[str, int, int, dict, int]:
+    """Collect and write one episode. A policy with an ``episode_ok(arrays)`` health check gets up to
+    MAX_ATTEMPTS tries, each from seeds of its own (so the data stay deterministic)."""
     split, index = task
     w = _WORKER
-    env_seed, policy_seed = episode_seeds(w["seed"], split, index)
-    policy = w["env"].unwrapped.scripted_policy(np.random.default_rng(policy_seed), **w["policy_kwargs"])
-    arrays = run_episode(w["env"], policy, env_seed, w["steps"])
+    for attempt in range(MAX_ATTEMPTS):
+        env_seed, policy_seed = episode_seeds(w["seed"], split, index, attempt)
+        policy = w["env"].unwrapped.scripted_policy(np.random.default_rng(policy_seed), **w["policy_kwargs"])
+        arrays = run_episode(w["env"], policy, env_seed, w["steps"])
+        if getattr(policy, "episode_ok", None) is None or policy.episode_ok(arrays):
+            break
+    else:
+        raise DatasetError(
+            f"{split} episode {index} failed the policy's health check {MAX_ATTEMPTS} times in a row; "
+            "the env or the policy is broken"
+        )
     nbytes = write_episode(episode_path(w["root"], split, index), arrays)
     keys = {k: {"shape": list(v.shape[1:]), "dtype": v.dtype.str} for k, v in arrays.items()}
-    return split, len(arrays["actions"]), nbytes, keys
+    return split, len(arrays["actions"]), nbytes, keys, attempt
 
 
 # ----- the command -----
@@ -177,6 +190,13 @@ def collect(config: CollectConfig) -> Dataset:
     env_id = qualified_env_id(config.env)
     env_kwargs = {"obs_type": config.obs_type, **config.env_kwargs}
     probe = make_env(env_id, **env_kwargs)
+    # An env may name the constructor arguments its data are collected with (Scene: random scenes
+    # instead of the evaluation tasks); the user's --env-kwargs win.
+    defaults = getattr(probe.unwrapped, "collection_env_kwargs", None) or {}
+    if any(key not in env_kwargs for key in defaults):
+        env_kwargs = {**defaults, **env_kwargs}
+        probe.close()
+        probe = make_env(env_id, **env_kwargs)
     collector, steps = _policy_description(probe, config.episode_length, config.policy_kwargs)
     probe.close()
     if steps < 1:
@@ -242,7 +262,8 @@ def collect(config: CollectConfig) -> Dataset:
 
 
 def _run(results, metadata: dict, transitions: dict, root: Path, bar: tqdm) -> None:
-    for split, length, _nbytes, keys in results:
+    for split, length, _nbytes, keys, retries in results:
+        metadata["rejected_episodes"] = metadata.get("rejected_episodes", 0) + retries
         if not metadata["keys"]:
             metadata["keys"] = keys
             write_metadata(root, metadata)

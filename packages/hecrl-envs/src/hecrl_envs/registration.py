@@ -10,6 +10,8 @@ PPP_MAX_STEPS = {1: 500, 2: 800, 3: 1000, 4: 1200, 5: 1500, 6: 2000}
 STACK_VARIANTS = (("2", 2, "stack", 500), ("3", 3, "stack", 1000), ("4-2", 4, "stack_pairs", 1200))
 TETRIS_ENTRY_POINT = "hecrl_envs.tetris.env:PushTetrisEnv"
 TETRIS_MAX_STEPS = {1: 500, 2: 800, 3: 1000, 4: 1200, 5: 1500, 6: 2000, 7: 2000}
+SCENE_ENTRY_POINT = "hecrl_envs.scene.env:SceneEnv"
+SCENE_MAX_STEPS = 1000
 
 
 def _specs() -> dict[str, dict]:
@@ -30,6 +32,9 @@ def _specs() -> dict[str, dict]:
         specs[f"HECRL/Push-Tetris-{n}-v0"] = dict(
             entry_point=TETRIS_ENTRY_POINT, max_episode_steps=steps, kwargs={"num_objects": n}
         )
+    specs["HECRL/Scene-v0"] = dict(
+        entry_point=SCENE_ENTRY_POINT, max_episode_steps=SCENE_MAX_STEPS, kwargs={}
+    )
     return specs
 
 

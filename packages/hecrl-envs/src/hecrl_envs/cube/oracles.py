@@ -49,7 +49,7 @@ def nearest_symmetric_yaw(reference: float, yaw: float, order: int) -> float:
     return float(candidates[np.argmin(np.abs(reference - candidates))])
 
 
-def _action(diff: np.ndarray, yaw_diff: float, gripper: float) -> np.ndarray:
+def oracle_action(diff: np.ndarray, yaw_diff: float, gripper: float) -> np.ndarray:
     action = np.empty(5)
     action[:3] = stretch(diff) * GAIN_POS
     action[3] = yaw_diff * GAIN_YAW
@@ -84,26 +84,26 @@ class PickPlaceOracle:
 
         if not at_target:
             if not over_cube:  # 1: above the cube
-                action = _action(s.cube_pos + ABOVE_OFFSET - eff, cube_yaw - s.effector_yaw, -1.0)
+                action = oracle_action(s.cube_pos + ABOVE_OFFSET - eff, cube_yaw - s.effector_yaw, -1.0)
             elif not at_cube:  # 2: down to the cube
-                action = _action(s.cube_pos - eff, cube_yaw - s.effector_yaw, -1.0)
+                action = oracle_action(s.cube_pos - eff, cube_yaw - s.effector_yaw, -1.0)
             elif not closed:  # 3: grasp
-                action = _action(s.cube_pos - eff, cube_yaw - s.effector_yaw, 1.0)
+                action = oracle_action(s.cube_pos - eff, cube_yaw - s.effector_yaw, 1.0)
             elif not above and not over_target:  # 4: lift
                 lift = np.array([s.cube_pos[0], s.cube_pos[1], 2 * ABOVE_OFFSET[2]])
-                action = _action(lift - eff, goal_yaw - cube_yaw, 1.0)
+                action = oracle_action(lift - eff, goal_yaw - cube_yaw, 1.0)
             elif not over_target:  # 5: carry above the target
-                action = _action(target_pos + ABOVE_OFFSET - eff, goal_yaw - cube_yaw, 1.0)
+                action = oracle_action(target_pos + ABOVE_OFFSET - eff, goal_yaw - cube_yaw, 1.0)
             else:  # 6: lower onto the target
-                action = _action(target_pos - eff, goal_yaw - cube_yaw, 1.0)
+                action = oracle_action(target_pos - eff, goal_yaw - cube_yaw, 1.0)
         else:
             if not opened:  # 7: release
-                action = _action(target_pos - eff, goal_yaw - cube_yaw, -1.0)
+                action = oracle_action(target_pos - eff, goal_yaw - cube_yaw, -1.0)
             elif not above:  # 8: rise
                 rise = np.array([s.cube_pos[0], s.cube_pos[1], 2 * ABOVE_Z])
-                action = _action(rise - eff, self.final_yaw - s.effector_yaw, -1.0)
+                action = oracle_action(rise - eff, self.final_yaw - s.effector_yaw, -1.0)
             else:  # 9: retreat to the final pose
-                action = _action(self.final_pos - eff, self.final_yaw - s.effector_yaw, -1.0)
+                action = oracle_action(self.final_pos - eff, self.final_yaw - s.effector_yaw, -1.0)
             if np.linalg.norm(self.final_pos - eff) <= 0.04:
                 self.done = True
         self.steps += 1
@@ -139,12 +139,12 @@ class PushOracle:
         )
         yaw_diff = psi - s.effector_yaw
         if not self.pushing and np.linalg.norm(side[:2] - eff[:2]) > 0.04:  # 1: above the side point
-            action = _action(side + ABOVE_OFFSET - eff, yaw_diff, -1.0)
+            action = oracle_action(side + ABOVE_OFFSET - eff, yaw_diff, -1.0)
         elif not self.pushing and np.linalg.norm(side - eff) > 0.02:  # 2: down beside the cube
-            action = _action(side - eff, yaw_diff, 1.0)
+            action = oracle_action(side - eff, yaw_diff, 1.0)
         else:  # 3: push toward the cube's centre
             self.pushing = True
-            action = _action(s.cube_pos - eff, yaw_diff, 1.0)
+            action = oracle_action(s.cube_pos - eff, yaw_diff, 1.0)
             self.push_steps += 1
         self.steps += 1
         if self.steps >= PUSH_MAX_STEPS or self.push_steps >= PUSH_STEPS:

@@ -4,8 +4,8 @@ Two render qualities:
 
 - ``"fast"`` (default): no shadows, reflections or multisampling, and the arm drawn from a separate
   render model with decimated visual meshes (``meshes.py``). Before each frame the render model's
-  kinematics are set from the physics state (``qpos``, mocap poses) and its geom colours copied, so the
-  picture follows the simulation exactly while the physics model stays untouched.
+  kinematics are set from the physics state (``qpos``, mocap poses) and its geom and material colours
+  copied, so the picture follows the simulation exactly while the physics model stays untouched.
 - ``"full"``: MuJoCo's defaults (shadows, reflections, 4x multisampling) on the original meshes.
 
 One ``mujoco.Renderer`` per environment, created on first use and reused.
@@ -107,6 +107,7 @@ class MultiViewRenderer:
         d.mocap_pos[:] = physics_data.mocap_pos
         d.mocap_quat[:] = physics_data.mocap_quat
         self.model.geom_rgba[:] = self.physics_model.geom_rgba
+        self.model.mat_rgba[:] = self.physics_model.mat_rgba  # e.g. Scene's lock colours on the handles
         mujoco.mj_kinematics(self.model, d)
         mujoco.mj_camlight(self.model, d)
         return d
