@@ -234,3 +234,25 @@ def test_bad_options_and_arguments(env):
     with pytest.raises(ValueError, match=r"\[-1, 1\]"):
         env.reset(seed=0)
         env.step(np.full(5, 2.0))
+
+
+def test_hecrl_collect_uses_collection_mode_and_retries_unhealthy_episodes(tmp_path, monkeypatch):
+    from hecrl_data.collect import CollectConfig, collect
+    from hecrl_envs.scene.collector import SceneCollector
+
+    verdicts = iter([False, True, True])  # the first try of the first episode is rejected
+    monkeypatch.setattr(SceneCollector, "episode_ok", lambda self, arrays: next(verdicts))
+    config = CollectConfig(
+        env="HECRL/Scene-v0", episodes=2, out=tmp_path / "scene", episode_length=15, val_fraction=0
+    )
+    dataset = collect(config)
+    meta = dataset.metadata
+    assert meta["env_kwargs"] == {"obs_type": "state", "mode": "data_collection"}
+    assert meta["rejected_episodes"] == 1 and meta["collector"]["name"] == "SceneCollector"
+    episode = dataset.episode(0)
+    assert episode["observations/observation"].shape == (16, 6, 13)
+    assert episode["observations/achieved_goal"].shape == (16, 7)
+    # Offline relabelling through the gym interface alone: reward of reaching a later configuration.
+    env = dataset.make_env()
+    achieved = episode["observations/achieved_goal"]
+    assert env.unwrapped.compute_reward(achieved[1:], achieved[-1:])[-1] == 0.0
