@@ -29,6 +29,10 @@ def tile(views: np.ndarray) -> np.ndarray:
 
 def run(env_id: str, seed: int, steps: int, out: Path) -> dict:
     env = gym.make(env_id, obs_type="pixels")
+    collection_kwargs = getattr(env.unwrapped, "collection_env_kwargs", None)
+    if collection_kwargs:  # e.g. Scene: random scenes, as hecrl-collect makes them
+        env.close()
+        env = gym.make(env_id, obs_type="pixels", **collection_kwargs)
     env_seed, policy_seed = np.random.SeedSequence(seed).generate_state(2)  # two independent streams
     policy = env.unwrapped.scripted_policy(int(policy_seed))
     obs, info = env.reset(seed=int(env_seed))
