@@ -51,8 +51,8 @@ def test_state_layout(env):
     np.testing.assert_allclose(s[1, :3], (env.cube_positions[0] - [0.425, 0, 0]) * 10, atol=1e-5)
     np.testing.assert_allclose(s[1, 3] ** 2 + s[1, 4] ** 2, 1.0, atol=1e-5)
     # Task 2 starts with drawer and window open and both locked.
-    assert s[2, 3] == pytest.approx(env.drawer_position / -0.16) and s[2, 3] > 0.9 and s[2, 4] == 1
-    assert s[3, 3] == pytest.approx(env.window_position / 0.2) and s[3, 3] > 0.9 and s[3, 4] == 1
+    assert s[2, 3] == pytest.approx(env.drawer_position / -0.16) and s[2, 3] > 0.9 and s[2, 4] == 0
+    assert s[3, 3] == pytest.approx(env.window_position / 0.2) and s[3, 3] > 0.9 and s[3, 4] == 0
     assert s[4, 3] == 0 and s[5, 3] == 0  # buttons: locked (state 0), not pressed
     handle, _ = env.handle("drawer")
     np.testing.assert_allclose(s[2, :3], (handle - [0.425, 0, 0]) * 10, atol=1e-5)
@@ -149,6 +149,19 @@ def test_locked_drawer_does_not_open(env):
     assert _drawer_travel(env, unlocked=False) < 1e-3
 
 
+def test_locked_window_does_not_open(env):
+    travel = {}
+    for unlocked, task_id in ((True, 1), (False, 4)):  # closed window, unlocked / locked
+        env.reset(seed=0, options={"task_id": task_id})
+        start = env.window_position
+        env.data.qfrc_applied[env._window_dof] = 5.0  # push toward open (0.2)
+        for _ in range(10):
+            env.step(np.zeros(5))
+        env.data.qfrc_applied[:] = 0.0
+        travel[unlocked] = abs(env.window_position - start)
+    assert travel[True] > 0.05 and travel[False] < 1e-3
+
+
 def test_pressing_a_button_toggles_its_lock():
     env = SceneEnv(obs_type="pixels")
     env.reset(seed=0, options={"task_id": 4})  # both locked
@@ -162,6 +175,7 @@ def test_pressing_a_button_toggles_its_lock():
         if env.button_states[0]:
             break
     assert env.button_states.tolist() == [1, 0]  # button 0 unlocked the drawer, button 1 untouched
+    assert env._state()[2, 4] == 1 and env._state()[3, 4] == 0  # the drawer row says unlocked
     assert env.model.dof_damping[env._drawer_dof] == UNLOCKED_DAMPING
     assert env.model.dof_damping[env._window_dof] == LOCKED_DAMPING
     # Driving the joint past the threshold from above toggles it back; staying down does not toggle again.
@@ -171,8 +185,20 @@ def test_pressing_a_button_toggles_its_lock():
     assert env.button_states[0] == 0
     env._update_buttons(previous=np.array([-0.019, 0.0]))
     assert env.button_states[0] == 1
-    # The picture shows the lock colours (button and handle), also through the fast render model.
-    assert np.abs(env.render_views()[0].astype(int) - before).sum() > 0
+    # The picture shows the lock colours, also through the fast render model: at a fixed state, locking the
+    # window turns its button (a geom colour) and its handle (a material colour) red.
+    del before
+    env.button_states[:] = (1, 1)
+    env._apply_button_states()
+    unlocked = env.render_views()[0].astype(int)
+    env.button_states[1] = 0
+    env._apply_button_states()
+    locked = env.render_views()[0].astype(int)
+    changed = np.abs(locked - unlocked).sum(axis=-1) > 30
+    redder = (locked[..., 0] - locked[..., 1:].mean(axis=-1))[changed]
+    assert changed.sum() > 20 and np.median(redder) > 100
+    env.model.mat_rgba[env._handle_materials[1]] = (0.9, 0.9, 0.9, 1)  # the handle's colour is a material's
+    assert np.abs(env.render_views()[0].astype(int) - locked).sum(axis=-1).astype(bool).sum() > 10
 
 
 def test_collector_does_every_subtask_type():
@@ -211,9 +237,15 @@ def test_collector_is_deterministic_and_checks_health():
     behind = ok.copy()
     behind[1, 1:3] = [-0.31, 0.02]  # behind the drawer, on the floor
     assert not policy.episode_ok({"observations/achieved_goal": behind})
-    in_drawer = ok.copy()
-    in_drawer[1, 1:3] = [-0.31, 0.066]
-    assert policy.episode_ok({"observations/achieved_goal": in_drawer})
+    in_band = ok.copy()
+    in_band[1, 1:3] = [-0.31, 0.066]
+    assert policy.episode_ok({"observations/achieved_goal": in_band})
+    nudged = ok.copy()  # a cube in the open drawer, lifted above the band by the gripper
+    nudged[:, 3] = -0.16
+    nudged[1, :3] = [0.388, -0.322, 0.091]
+    assert policy.episode_ok({"observations/achieved_goal": nudged})
+    nudged[1, 1] = -0.55  # behind the drawer box: lost
+    assert not policy.episode_ok({"observations/achieved_goal": nudged})
 
 
 @pytest.mark.parametrize("task_id", [0, 6, "3", True, 2.0])
@@ -253,6 +285,25 @@ def test_hecrl_collect_uses_collection_mode_and_retries_unhealthy_episodes(tmp_p
     assert episode["observations/observation"].shape == (16, 6, 13)
     assert episode["observations/achieved_goal"].shape == (16, 7)
     # Offline relabelling through the gym interface alone: reward of reaching a later configuration.
+    monkeypatch.undo()
+    assert dataset.make_env().unwrapped.scripted_policy(0).episode_ok(episode)  # the real check passes
     env = dataset.make_env()
     achieved = episode["observations/achieved_goal"]
     assert env.unwrapped.compute_reward(achieved[1:], achieved[-1:])[-1] == 0.0
+
+
+def test_subtask_progress_through_steps_and_respawn(env):
+    env.reset(seed=0, options={"task_id": 1})  # open drawer | open window
+    env.data.qpos[env._drawer_qpos] = -0.16
+    _, _, _, _, info = env.step(np.zeros(5))
+    assert info["subtasks"] == {"open_drawer": True, "open_window": False}
+    assert info["subtask_progress"] == 0.5
+    env.data.qpos[env._drawer_qpos] = 0.0  # closing it again keeps the credit
+    _, _, _, _, info = env.step(np.zeros(5))
+    assert info["subtask_progress"] == 0.5 and not info["is_success"]
+    # A cube thrown far out of the workspace (a numerical blow-up) is put back on the table in task mode.
+    env.data.qpos[env._cube_qpos[0] : env._cube_qpos[0] + 3] = [1.0, 0.0, 0.02]
+    _, _, _, _, info = env.step(np.zeros(5))
+    assert info.get("respawned")
+    low, high = tasks.OBJECT_BOUNDS
+    assert np.all(low <= env.cube_positions[0, :2]) and np.all(env.cube_positions[0, :2] <= high)

@@ -43,8 +43,8 @@ class SubTarget:
 
 
 @dataclass
-class CollectorSettings:
-    """Noise and task-mix settings of the scripted collectors (defaults: the reference's)."""
+class NoiseSettings:
+    """The collection noise every MuJoCo collector shares (defaults: the reference's)."""
 
     p_random_action: float = 0.1
     """Probability of a uniformly random action instead of the oracle's."""
@@ -52,6 +52,12 @@ class CollectorSettings:
     """Upper bound of the per-episode noise level xi ~ U(0, action_noise)."""
     noise_scale: tuple[float, ...] = (1.0, 1.0, 1.0, 3.0, 5.0)
     """Per-dimension multiplier of xi (the reference uses 5 on the gripper; OGBench 10)."""
+
+
+@dataclass
+class CollectorSettings(NoiseSettings):
+    """Noise and task-mix settings of the cube collectors (defaults: the reference's)."""
+
     p_pick_place: float = 0.3
     """PPP only: probability that a sub-task is pick-and-place rather than push."""
     p_stack: float | None = None
@@ -60,47 +66,87 @@ class CollectorSettings:
     """Stack probability of the first sub-task of an episode (the reference always uses 0.5)."""
 
 
-class CubeCollector:
-    """Shared machinery: noise, oracle switching, reading the env state."""
+def top_cubes(positions: np.ndarray, candidates=None) -> list[int]:
+    """Cubes (among ``candidates``, default all) with no other cube on top: higher and within 2 cm in xy."""
+    candidates = range(len(positions)) if candidates is None else candidates
+    return [
+        i
+        for i in candidates
+        if not any(
+            q[2] > positions[i][2] and np.linalg.norm(q[:2] - positions[i][:2]) < 0.02
+            for j, q in enumerate(positions)
+            if j != i
+        )
+    ]
 
-    def __init__(self, env, rng: np.random.Generator, settings: CollectorSettings):
+
+class NoisyOracleCollector:
+    """A sequence of oracle subtasks with the reference's noise (the protocol in the module docstring).
+
+    Subclasses choose subtasks (``_begin_subtask``, which sets ``self.oracle``) and compute the oracle's
+    action (``_oracle_action``); on a random-action step the oracle is not consulted.
+    """
+
+    def __init__(self, env, rng: np.random.Generator, settings: NoiseSettings):
         self.env = env
         self.rng = rng
         self.settings = settings
-        self.pick_place = PickPlaceOracle(rng, env.arm_sampling_bounds)
-        self.push = PushOracle(rng)
-        self.target: SubTarget | None = None
+        self.oracle = None
         self.noise_std = np.zeros(5)
 
-    # ----- protocol -----
     def reset(self) -> None:
-        """Start a new episode: new noise level and a fresh first sub-task (no state carries over)."""
+        """Start a new episode: new noise level and a fresh first subtask (no state carries over)."""
         self.noise_std = self.rng.uniform(0, self.settings.action_noise) * np.asarray(
             self.settings.noise_scale
         )
         self._reset_episode_state()
-        self._start(self._choose_target(first=True))
+        self._begin_subtask(first=True)
 
     def __call__(self, observation=None) -> np.ndarray:
-        if self.target is None:
+        if self.oracle is None:
             raise RuntimeError("call policy.reset() after env.reset() before asking for actions")
         self._before_action()
         if self.oracle.done:
-            self._start(self._choose_target(first=False))
+            self._end_subtask()
+            self._begin_subtask(first=False)
         if self.rng.uniform() < self.settings.p_random_action:  # the oracle does not see this step
             action = self.rng.uniform(-1.0, 1.0, 5)
         else:
-            action = self.oracle.act(self._arm_state(self.target.cube), self.target.pos, self.target.yaw)
-            action = action + self.rng.normal(0.0, 1.0, 5) * self.noise_std
+            action = self._oracle_action() + self.rng.normal(0.0, 1.0, 5) * self.noise_std
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
-    # ----- hooks -----
     def _reset_episode_state(self) -> None:
         pass
 
     def _before_action(self) -> None:
         pass
 
+    def _end_subtask(self) -> None:
+        pass
+
+    def _begin_subtask(self, first: bool) -> None:
+        raise NotImplementedError
+
+    def _oracle_action(self) -> np.ndarray:
+        raise NotImplementedError
+
+
+class CubeCollector(NoisyOracleCollector):
+    """Shared machinery of the cube collectors: sub-targets, the pick-place and push oracles."""
+
+    def __init__(self, env, rng: np.random.Generator, settings: CollectorSettings):
+        super().__init__(env, rng, settings)
+        self.pick_place = PickPlaceOracle(rng, env.arm_sampling_bounds)
+        self.push = PushOracle(rng)
+        self.target: SubTarget | None = None
+
+    def _begin_subtask(self, first: bool) -> None:
+        self._start(self._choose_target(first))
+
+    def _oracle_action(self) -> np.ndarray:
+        return self.oracle.act(self._arm_state(self.target.cube), self.target.pos, self.target.yaw)
+
+    # ----- hooks -----
     def _choose_target(self, first: bool) -> SubTarget:
         raise NotImplementedError
 
@@ -119,19 +165,6 @@ class CubeCollector:
             cube_pos=env.cube_positions[cube],
             cube_yaw=float(env.cube_yaws[cube]),
         )
-
-    def _top_cubes(self, positions: np.ndarray) -> list[int]:
-        """Cubes with no other cube on top (higher and within 2 cm in xy)."""
-        tops = []
-        for i, p in enumerate(positions):
-            covered = any(
-                q[2] > p[2] and np.linalg.norm(q[:2] - p[:2]) < 0.02
-                for j, q in enumerate(positions)
-                if j != i
-            )
-            if not covered:
-                tops.append(i)
-        return tops
 
     def _free_table_spot(self, positions: np.ndarray) -> np.ndarray:
         xy = layout.sample_free_xy(self.rng, 1, occupied=positions)[0]
@@ -152,7 +185,7 @@ class PickPlacePushCollector(CubeCollector):
 
     def _choose_target(self, first: bool) -> SubTarget:
         positions = self.env.cube_positions
-        tops = self._top_cubes(positions)
+        tops = top_cubes(positions)
         cube = int(self.rng.choice(tops))
         task = "pick_place" if self.rng.uniform() < self.settings.p_pick_place else "push"
         if len(tops) >= 2 and self.rng.uniform() < self._p_stack(first):
@@ -226,7 +259,7 @@ class StackCollector(CubeCollector):
             self.tower.level = self._misplaced_level() or 0
             return self._tower_target()
         positions = self.env.cube_positions
-        tops = self._top_cubes(positions)
+        tops = top_cubes(positions)
         if len(tops) >= 2 and self.rng.uniform() < self._p_stack(first):
             n = self.env.num_cubes
             base = self._free_table_spot(positions)

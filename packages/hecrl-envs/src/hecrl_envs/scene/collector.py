@@ -28,33 +28,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hecrl_envs.cube.collector import NoiseSettings, NoisyOracleCollector, top_cubes
 from hecrl_envs.cube.oracles import ArmState, PickPlaceOracle
 from hecrl_envs.scene import tasks
 from hecrl_envs.scene.oracles import DRAWER, WINDOW, ButtonOracle, HandleOracle
 
 SUBTASK_TYPES = (
-    "cube_move",
-    "cube_in_drawer",
-    "button_press",
-    "drawer_open",
-    "drawer_close",
-    "window_open",
-    "window_close",
+    "move_cube",
+    "put_cube_in_drawer",
+    "press_button",
+    "open_drawer",
+    "close_drawer",
+    "open_window",
+    "close_window",
 )
 DRAWER_OPEN_FOR_CUBE = -0.12  # the drawer counts as open enough to take the cube
-TOP_CUBE_XY = 0.02
 
 
 @dataclass
-class SceneCollectorSettings:
+class SceneCollectorSettings(NoiseSettings):
     """Noise and task-mix settings of the Scene collector (defaults: the reference's)."""
 
-    p_random_action: float = 0.1
-    """Probability of a uniformly random action instead of the oracle's."""
-    action_noise: float = 0.1
-    """Upper bound of the per-episode noise level xi ~ U(0, action_noise)."""
-    noise_scale: tuple[float, ...] = (1.0, 1.0, 1.0, 3.0, 5.0)
-    """Per-dimension multiplier of xi (the reference uses 5 on the gripper; OGBench 10)."""
     p_put_in_drawer: float = 0.3
     """Probability that a cube subtask targets the open, empty drawer."""
     locked_weight: float = 0.25
@@ -73,15 +67,13 @@ class Subtask:
     value: float = 0.0  # button state or slide position to reach
 
 
-class SceneCollector:
+class SceneCollector(NoisyOracleCollector):
     """Noisy subtask policy for ``SceneEnv`` (protocol as in ``hecrl_envs.cube.collector``)."""
 
     episode_length = 1000  # the reference's Scene datasets: 1000 episodes x 1000 steps
 
     def __init__(self, env, rng: np.random.Generator, settings: SceneCollectorSettings):
-        self.env = env
-        self.rng = rng
-        self.settings = settings
+        super().__init__(env, rng, settings)
         bounds = env.arm_sampling_bounds
         self.oracles = {
             "cube": PickPlaceOracle(rng, bounds),
@@ -90,35 +82,27 @@ class SceneCollector:
             "window": HandleOracle(rng, bounds, WINDOW),
         }
         self.subtask: Subtask | None = None
-        self.noise_std = np.zeros(5)
         self.stats = {"started": Counter(), "completed": Counter()}
-
-    # ----- protocol -----
-    def reset(self) -> None:
-        self.noise_std = self.rng.uniform(0, self.settings.action_noise) * np.asarray(
-            self.settings.noise_scale
-        )
-        self._start(self._choose_subtask())
-
-    def __call__(self, observation=None) -> np.ndarray:
-        if self.subtask is None:
-            raise RuntimeError("call policy.reset() after env.reset() before asking for actions")
-        if self.oracle.done:
-            self._finish()
-            self._start(self._choose_subtask())
-        if self.rng.uniform() < self.settings.p_random_action:  # the oracle does not see this step
-            action = self.rng.uniform(-1.0, 1.0, 5)
-        else:
-            action = self._oracle_action() + self.rng.normal(0.0, 1.0, 5) * self.noise_std
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
 
     def episode_ok(self, arrays: dict[str, np.ndarray]) -> bool:
         """The reference's intended health check: reject an episode whose cube ever left the scene
-        (y >= 0.29, or y <= -0.3 outside the drawer's height band 0.06-0.08)."""
-        cubes = arrays["observations/achieved_goal"][:, : 3 * self.env.num_cubes].reshape(-1, 3)
-        y, z = cubes[:, 1], cubes[:, 2]
+        (y >= 0.29, or y <= -0.3 outside the drawer's height band 0.06-0.08). A cube inside the drawer
+        box is never counted as lost (a nudged cube in an open drawer can briefly rise above the band)."""
+        n = self.env.num_cubes
+        goals = arrays["observations/achieved_goal"]
+        cubes = goals[:, : 3 * n].reshape(len(goals), n, 3)
+        y, z = cubes[..., 1], cubes[..., 2]
         lost = (y >= 0.29) | ((y <= -0.3) & ((z < 0.06) | (z > 0.08)))
+        lost &= ~self.env.in_drawer_box(cubes, goals[:, 3 * n, None])
         return not bool(lost.any())
+
+    # ----- hooks -----
+    def _begin_subtask(self, first: bool) -> None:
+        self._start(self._choose_subtask())
+
+    def _end_subtask(self) -> None:
+        if self._achieved():
+            self.stats["completed"][self.subtask.label] += 1
 
     # ----- subtasks -----
     def _choose_subtask(self) -> Subtask:
@@ -136,38 +120,28 @@ class SceneCollector:
         )
         kind = ("cube", "button", "drawer", "window")[rng.choice(4, p=weights / weights.sum())]
         if kind == "cube":
-            tops = [
-                i
-                for i in outside
-                if not any(
-                    positions[j][2] > positions[i][2]
-                    and np.linalg.norm(positions[j][:2] - positions[i][:2]) < TOP_CUBE_XY
-                    for j in range(env.num_cubes)
-                    if j != i
-                )
-            ]
-            cube = int(rng.choice(tops))
+            cube = int(rng.choice(top_cubes(positions, outside)))
             drawer_empty = len(outside) == env.num_cubes
             allowed = len(outside) == 2 if s.require_two_cubes_for_drawer else drawer_empty
             if env.drawer_position < DRAWER_OPEN_FOR_CUBE and allowed and rng.uniform() < s.p_put_in_drawer:
                 pos = tasks.DRAWER_CENTRE.copy()
                 pos[:2] += rng.uniform(-0.005, 0.005, size=2)
-                label = "cube_in_drawer"
+                label = "put_cube_in_drawer"
             else:
                 xy = rng.uniform(tasks.OBJECT_BOUNDS[0], tasks.OBJECT_BOUNDS[1])
                 pos = np.array([xy[0], xy[1], tasks.CUBE_Z])
-                label = "cube_move"
+                label = "move_cube"
             return Subtask("cube", label, cube, pos, float(rng.uniform(0, 2 * np.pi)))
         if kind == "button":
             i = int(rng.integers(2))
-            return Subtask("button", "button_press", i, value=float(1 - buttons[i]))
+            return Subtask("button", "press_button", i, value=float(1 - buttons[i]))
         if kind == "drawer":
             opening = env.drawer_position >= -0.08
             return Subtask(
-                "drawer", "drawer_open" if opening else "drawer_close", value=-0.16 if opening else 0.0
+                "drawer", "open_drawer" if opening else "close_drawer", value=-0.16 if opening else 0.0
             )
         opening = env.window_position <= 0.1
-        return Subtask("window", "window_open" if opening else "window_close", value=0.2 if opening else 0.0)
+        return Subtask("window", "open_window" if opening else "close_window", value=0.2 if opening else 0.0)
 
     def _start(self, subtask: Subtask) -> None:
         self.subtask = subtask
@@ -183,10 +157,6 @@ class SceneCollector:
             return bool(env.button_states[t.index] == t.value)
         now = env.drawer_position if t.kind == "drawer" else env.window_position
         return abs(now - t.value) <= tasks.SUCCESS_DISTANCE
-
-    def _finish(self) -> None:
-        if self._achieved():
-            self.stats["completed"][self.subtask.label] += 1
 
     def _oracle_action(self) -> np.ndarray:
         env, t = self.env, self.subtask

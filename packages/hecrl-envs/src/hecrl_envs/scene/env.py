@@ -15,8 +15,8 @@ Observation (a Dict, GoalEnv style):
   ===========  =======================================================================
   agent        x', y', z' of the pinch point, cos yaw, sin yaw, 3 * gripper opening
   cube i       x', y', z', cos yaw, sin yaw, 0
-  drawer       handle x', y', z', opening (0 closed .. 1 open), locked (1/0), 0
-  window       handle x', y', z', opening (0 closed .. 1 open), locked (1/0), 0
+  drawer       handle x', y', z', opening (0 closed .. 1 open), unlocked (1/0), 0
+  window       handle x', y', z', opening (0 closed .. 1 open), unlocked (1/0), 0
   button i     top x', y', z', unlocked (1/0), press depth (0 up .. 1 fully down), 0
   ===========  =======================================================================
 
@@ -196,7 +196,6 @@ class SceneEnv(UR5eEnv):
         ]
         self._drawer_site = m.site("drawer/drawer_handle_center").id
         self._window_site = m.site("window/window_handle_center").id
-        self._cube_geoms = [m.geom(f"object_{i}").id for i in range(self.num_cubes)]
 
     # ----- state access -----
     @property
@@ -236,10 +235,25 @@ class SceneEnv(UR5eEnv):
         return self.handle(part)[0] + (position - now) * self.data.xaxis[joint]
 
     def cube_in_drawer(self, position: np.ndarray) -> bool:
-        """Whether a point lies inside the drawer box (which moves with the drawer)."""
-        h = self.data.site_xpos[self._drawer_site][1]
-        low, high = np.array([0.21, h - 0.27, 0.0]), np.array([0.45, h - 0.07, 0.15])
-        return bool(np.all(low <= position) and np.all(position <= high))
+        """Whether a point lies inside the drawer box (which moves with the drawer), now."""
+        return bool(self.in_drawer_box(np.asarray(position), self.drawer_position))
+
+    def in_drawer_box(self, points: np.ndarray, drawer: np.ndarray | float) -> np.ndarray:
+        """Vectorised: whether points (..., 3) lie in the drawer box with the drawer slide at ``drawer``
+        (broadcast against the points' leading axes): x in [0.21, 0.45], y within [h - 0.27, h - 0.07] of
+        the handle's y, z in [0, 0.15]."""
+        handle_y = (
+            self.handle_at("drawer", 0.0)[1] + np.asarray(drawer) * self.data.xaxis[self._drawer_joint][1]
+        )
+        p = np.asarray(points)
+        return (
+            (p[..., 0] >= 0.21)
+            & (p[..., 0] <= 0.45)
+            & (p[..., 1] >= handle_y - 0.27)
+            & (p[..., 1] <= handle_y - 0.07)
+            & (p[..., 2] >= 0.0)
+            & (p[..., 2] <= 0.15)
+        )
 
     def configuration(self) -> np.ndarray:
         """The current configuration vector (``achieved_goal``)."""
@@ -301,10 +315,10 @@ class SceneEnv(UR5eEnv):
         drawer, window = 1 + n, 2 + n
         state[drawer, :3] = (d.site_xpos[self._drawer_site] - POS_OFFSET) * POS_SCALE
         state[drawer, 3] = self.drawer_position / tasks.DRAWER_RANGE[0]
-        state[drawer, 4] = 1.0 - self.button_states[0]
+        state[drawer, 4] = self.button_states[0]
         state[window, :3] = (d.site_xpos[self._window_site] - POS_OFFSET) * POS_SCALE
         state[window, 3] = self.window_position / tasks.WINDOW_RANGE[1]
-        state[window, 4] = 1.0 - self.button_states[1]
+        state[window, 4] = self.button_states[1]
         for i in range(2):
             row = 3 + n + i
             state[row, :3] = (d.site_xpos[self._button_sites[i]] - POS_OFFSET) * POS_SCALE
