@@ -1,5 +1,6 @@
 """Scene: tasks, success test, button locks, the collector, determinism and errors."""
 
+import json
 from collections import Counter
 
 import gymnasium as gym
@@ -307,3 +308,24 @@ def test_subtask_progress_through_steps_and_respawn(env):
     assert info.get("respawned")
     low, high = tasks.OBJECT_BOUNDS
     assert np.all(low <= env.cube_positions[0, :2]) and np.all(env.cube_positions[0, :2] <= high)
+
+
+def test_hecrl_eval_runs_the_five_tasks_in_task_mode(tmp_path):
+    """A dataset records mode=data_collection; evaluation still cycles the five tasks in task mode."""
+    from hecrl_agents.config import EvalConfig
+    from hecrl_agents.evaluate import evaluate
+
+    class StandStill:
+        def reset_episode(self):
+            pass
+
+        def act(self, observation, goal):
+            return np.zeros((len(observation), 5), dtype=np.float32)
+
+    config = EvalConfig(episodes=6, max_steps=3, videos=0)
+    kwargs = {"obs_type": "state", "mode": "data_collection"}
+    metrics = evaluate(StandStill(), "hecrl_envs:HECRL/Scene-v0", kwargs, config, out=tmp_path)
+    episodes = json.loads((tmp_path / "metrics.json").read_text())["episodes"]
+    assert [e["task_id"] for e in episodes] == [1, 2, 3, 4, 5, 1]
+    assert {f"success_task_{k}" for k in range(1, 6)} <= set(metrics) and metrics["episodes"] == 6
+    assert metrics["success"] == 0.0 and 0.0 <= metrics["subtask_progress"] <= 1.0

@@ -103,7 +103,10 @@ _IMAGE_SCENE = {
     "sgiql.reachability_threshold": -25.0,
     "sgiql.num_subgoals": 16,
     "eval_every": 250_000,
+    "eval.episodes": 250,  # 50 per task (hecrl-eval cycles the env's five tasks)
 }
+# Scene from the entity state (not in the paper): the image settings without the particle-only keys.
+_STATE_SCENE = {k: v for k, v in _IMAGE_SCENE.items() if k not in ("eit.particle_split", "sgiql.awr_loss")}
 _IMAGE_TETRIS = {
     "steps": 1_001_000,
     "iql.alpha": 0.1,
@@ -115,6 +118,13 @@ _IMAGE_TETRIS = {
     "eval_every": 250_000,
 }
 _AWR = {"agent": "ec-sgiql", "sgiql.generator": "awr"}
+
+
+def _flat(image_preset: dict) -> dict:
+    """An image preset without the entity-only keys (for GCIQL / HIQL on flat VQ-VAE latents)."""
+    return {k: v for k, v in image_preset.items() if not k.startswith(("eit.", "sgiql."))}
+
+
 PRESETS: dict[str, dict] = {
     "ppp-cube-state/gciql": {"agent": "gciql", **_PPP},
     "ppp-cube-state/hiql": {"agent": "hiql", **_PPP},
@@ -141,7 +151,26 @@ PRESETS: dict[str, dict] = {
     # Image settings train on DLP latent datasets (entity arrays of particles).
     "ppp-cube-image/ec-sgiql": {"agent": "ec-sgiql", **_IMAGE_PPP},
     "ppp-cube-image/ec-sgiql-awr": {**_AWR, **_IMAGE_PPP},
+    "ppp-cube-image/ec-iql": {"agent": "ec-iql", **_IMAGE_PPP},
+    # Flat baselines on VQ-VAE latent datasets (one vector of views x 1024).
+    "ppp-cube-image/gciql": {"agent": "gciql", **_flat(_IMAGE_PPP), "iql.alpha": 0.2},
+    "ppp-cube-image/hiql": {"agent": "hiql", **_flat(_IMAGE_PPP), "iql.alpha": 0.3},
     "scene-image/ec-sgiql": {"agent": "ec-sgiql", **_IMAGE_SCENE},
+    "scene-image/ec-iql": {"agent": "ec-iql", **_IMAGE_SCENE},
+    "scene-image/gciql": {"agent": "gciql", **_flat(_IMAGE_SCENE), "iql.alpha": 0.2},
+    "scene-image/hiql": {
+        "agent": "hiql",
+        **_flat(_IMAGE_SCENE),
+        "iql.alpha": 0.4,
+        "iql.subgoal_steps": 50,
+        "iql.num_subgoals": 16,
+    },
+    "scene-state/gciql": {"agent": "gciql", **_flat(_STATE_SCENE), "iql.alpha": 0.2},
+    "scene-state/ec-iql": {"agent": "ec-iql", **_STATE_SCENE},
+    "scene-state/ec-sgiql": {"agent": "ec-sgiql", **_STATE_SCENE},
+    "push-tetris-image/ec-iql": {"agent": "ec-iql", **_IMAGE_TETRIS},
+    "push-tetris-image/gciql": {"agent": "gciql", **_flat(_IMAGE_TETRIS)},
+    "push-tetris-image/hiql": {"agent": "hiql", **_flat(_IMAGE_TETRIS)},
     "scene-image/ec-sgiql-awr": {**_AWR, **_IMAGE_SCENE},
     "push-tetris-image/ec-sgiql": {"agent": "ec-sgiql", **_IMAGE_TETRIS},
     "push-tetris-image/ec-sgiql-awr": {**_AWR, **_IMAGE_TETRIS},

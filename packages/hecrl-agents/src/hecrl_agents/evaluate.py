@@ -22,23 +22,52 @@ from hecrl_agents.malloc import tune_malloc
 from hecrl_data.envs import make_env
 
 
-def evaluate(agent, env_id: str, env_kwargs: dict, config: EvalConfig, out: Path | None = None) -> dict:
+def evaluate(
+    agent,
+    env_id: str,
+    env_kwargs: dict,
+    config: EvalConfig,
+    out: Path | None = None,
+    encoder: dict | None = None,
+    encoder_checkpoint: str | None = None,
+) -> dict:
     """Run ``config.episodes`` episodes of ``agent`` and return the averaged final-step metrics.
 
+    ``encoder``: the ``encoder`` entry of a latent dataset's metadata; the pixel env is then wrapped so
+    the agent sees latents (``encoder_checkpoint`` overrides the recorded checkpoint path).
     Videos show the front view and the goal frame; for agents with subgoals on envs that can draw them
-    (``env.unwrapped.render_subgoal``, the state cube envs) the current subgoal appears as ghost cubes."""
+    (``env.unwrapped.render_subgoal``, the state cube envs) the current subgoal appears as ghost cubes,
+    and on encoded envs the decoded subgoal is shown beside the camera image.
+
+    An env may declare how it is evaluated: ``evaluation_env_kwargs`` override the dataset's kwargs (Scene
+    data come from random scenes, its evaluation is in task mode), and with ``evaluation_tasks`` episode k
+    resets with ``options={"task_id": tasks[k % len(tasks)]}``; the metrics then add ``success_task_<id>``.
+    """
     kwargs = dict(env_kwargs)
     if config.max_steps is not None:
         kwargs["max_episode_steps"] = config.max_steps
     env = make_env(env_id, render_mode="rgb_array", **kwargs)
-    draw_subgoals = hasattr(agent, "current_subgoals") and hasattr(env.unwrapped, "render_subgoal")
+    evaluation_kwargs = getattr(env.unwrapped, "evaluation_env_kwargs", None) or {}
+    if any(kwargs.get(key) != value for key, value in evaluation_kwargs.items()):
+        env.close()
+        env = make_env(env_id, render_mode="rgb_array", **{**kwargs, **evaluation_kwargs})
+    tasks = tuple(getattr(env.unwrapped, "evaluation_tasks", None) or ())
+    drawer = env.unwrapped
+    if encoder is not None:
+        from hecrl_agents.encoders.wrapper import encoded_env
+
+        device = str(getattr(getattr(agent, "normalizer", None), "mean", torch.zeros(0)).device)
+        env = drawer = encoded_env(env, encoder, checkpoint=encoder_checkpoint, device=device)
+    draw_subgoals = hasattr(agent, "current_subgoals") and hasattr(drawer, "render_subgoal")
     per_episode = []
     for k in tqdm(range(config.episodes), desc="evaluating", unit="episode", leave=False):
         record = out is not None and k < config.videos
-        obs, info = env.reset(seed=config.seed + k)
+        options = {"task_id": tasks[k % len(tasks)]} if tasks else None
+        obs, info = env.reset(seed=config.seed + k, options=options)
+        task_id = info.get("task_id")
         agent.reset_episode()
         goal_frame = info.get("goal_frame")
-        frames = []
+        frames, subgoal = [], None
         total, moved, steps, generated, fallbacks = 0.0, 0, 0, 0, 0
         while True:
             action = agent.act(obs["observation"][None], obs["goal"][None])[0]
@@ -48,7 +77,7 @@ def evaluate(agent, env_id: str, env_kwargs: dict, config: EvalConfig, out: Path
                 fallbacks += int(selection["fallback"].sum())
             if record:  # the subgoal the agent acts toward, on the state it acts in
                 subgoal = agent.current_subgoals()[0] if draw_subgoals else None
-                frames.append(_frame(env, goal_frame, subgoal))
+                frames.append(_frame(env, goal_frame, subgoal, drawer))
             obs, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             moved += bool(info.get("was_agent_object_interaction", False))
@@ -64,15 +93,24 @@ def evaluate(agent, env_id: str, env_kwargs: dict, config: EvalConfig, out: Path
         }
         if "final_coverage" in info:
             result["final_coverage"] = float(info["final_coverage"])
+        if "subtask_progress" in info:
+            result["subtask_progress"] = float(info["subtask_progress"])
+        if tasks:
+            result["task_id"] = int(task_id)
         if generated:
             result["subgoal_fallback_rate"] = fallbacks / generated
         per_episode.append(result)
         if record:
-            frames.append(_frame(env, goal_frame))
+            # the final state; an encoded env keeps the last subgoal panel so every frame has one width
+            frames.append(_frame(env, goal_frame, subgoal if encoder is not None else None, drawer))
             _write_video(out / f"episode_{k:03d}.mp4", frames, env.metadata.get("render_fps", 20))
     env.close()
-    keys = dict.fromkeys(key for r in per_episode for key in r)
+    keys = dict.fromkeys(key for r in per_episode for key in r if key != "task_id")
     metrics = {key: float(np.mean([r[key] for r in per_episode if key in r])) for key in keys}
+    for task in tasks:
+        done = [r["success"] for r in per_episode if r["task_id"] == task]
+        if done:
+            metrics[f"success_task_{task}"] = float(np.mean(done))
     metrics["episodes"] = len(per_episode)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -80,8 +118,9 @@ def evaluate(agent, env_id: str, env_kwargs: dict, config: EvalConfig, out: Path
     return metrics
 
 
-def _frame(env, goal_frame, subgoal=None) -> np.ndarray:
-    frame = env.render() if subgoal is None else env.unwrapped.render_subgoal(subgoal, views=[0])[0]
+def _frame(env, goal_frame, subgoal=None, drawer=None) -> np.ndarray:
+    drawer = env.unwrapped if drawer is None else drawer
+    frame = env.render() if subgoal is None else drawer.render_subgoal(subgoal, views=[0])[0]
     if goal_frame is None:
         return frame
     gap = np.full((frame.shape[0], 4, 3), 255, dtype=np.uint8)
@@ -153,6 +192,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--sweep", default=None, metavar="COUNTS", help="object counts to evaluate on, e.g. 1,2,3,4,5,6"
     )
+    parser.add_argument(
+        "--encoder",
+        default=None,
+        metavar="CKPT",
+        help="image agents: the encoder checkpoint, if it moved since the latent dataset was encoded",
+    )
     parser.add_argument("overrides", nargs="*", help="key=value, see above")
     args = parser.parse_args(argv)
     tune_malloc()  # reuse freed activation memory: faster on CPU (see hecrl_agents.malloc)
@@ -186,6 +231,11 @@ def main(argv: list[str] | None = None) -> None:
                 setattr(agent.sgiql, key, value)
         apply_overrides(agent, config, parse_overrides(args.overrides))
         counts = [int(n) for n in args.sweep.split(",")] if args.sweep else None
+        if checkpoint.get("encoder") and (counts or args.factoredness is not None):
+            raise ConfigError(
+                "--sweep and --factoredness work on state checkpoints only; this agent was trained on "
+                "encoded images (evaluate it with plain hecrl-eval --checkpoint ...)"
+            )
     except (ConfigError, FileNotFoundError, RuntimeError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
@@ -217,9 +267,17 @@ def main(argv: list[str] | None = None) -> None:
                 )
                 written = out / "sweep.json"
             else:
-                report["metrics"] = evaluate(agent, env_id, checkpoint["env_kwargs"], config, out)
+                report["metrics"] = evaluate(
+                    agent,
+                    env_id,
+                    checkpoint["env_kwargs"],
+                    config,
+                    out,
+                    encoder=checkpoint.get("encoder"),
+                    encoder_checkpoint=args.encoder,
+                )
                 written = out / "metrics.json"
-    except ValueError as error:
+    except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     print(json.dumps(report, indent=2))

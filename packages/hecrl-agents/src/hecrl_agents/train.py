@@ -1,6 +1,7 @@
 """``hecrl-train``: offline training of GCIQL, HIQL, EC-IQL, EC-SGIQL or EC-Diffuser on a hecrl-data dataset.
 
     hecrl-train [--config FILE] [key=value ...]       e.g. preset=ppp-cube-state/gciql dataset=data/ppp3
+    hecrl-train encoder|encode|pipeline key=value ... image encoders (see hecrl_agents.encoders.cli)
 
 The run directory (``out``) holds ``config.json``, ``checkpoints/{latest,best}.pt``, ``tensorboard/``
 and ``eval/step_<n>/`` (metrics.json and videos). Running the same command again resumes from
@@ -178,6 +179,7 @@ class Trainer:
             config=to_dict(self.config),
             env_id=self.dataset.env_id,
             env_kwargs=self.dataset.env_kwargs,
+            encoder=self.dataset.metadata.get("encoder"),  # latent datasets: how to encode the env's pixels
             step=self.step,
             best_success=self.best_success,
             sampler_rng=self.sampler.rng.bit_generator.state,
@@ -214,7 +216,12 @@ class Trainer:
         cfg = self.config.eval
         env_id = cfg.env_id or self.dataset.env_id
         metrics = evaluate(
-            self.agent, env_id, self.dataset.env_kwargs, cfg, self.out / "eval" / f"step_{self.step}"
+            self.agent,
+            env_id,
+            self.dataset.env_kwargs,
+            cfg,
+            self.out / "eval" / f"step_{self.step}",
+            encoder=self.dataset.metadata.get("encoder"),
         )
         metrics["step"] = self.step
         self.history.append(metrics)
@@ -274,6 +281,13 @@ class Trainer:
 
 def main(argv: list[str] | None = None) -> None:
     import argparse
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in ("encoder", "encode", "pipeline"):  # image encoders: hecrl_agents.encoders.cli
+        from hecrl_agents.encoders.cli import main as encoders_main
+
+        encoders_main(argv[0], argv[1:])
+        return
 
     parser = argparse.ArgumentParser(
         description=__doc__,

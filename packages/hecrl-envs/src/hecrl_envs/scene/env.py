@@ -81,8 +81,11 @@ class SceneEnv(UR5eEnv):
 
     # Narrowed in x (OGBench: up to 0.6) so that the arm does not hide the drawer and buttons.
     arm_sampling_bounds = np.array([[0.25, -0.2, 0.20], [0.40, 0.2, 0.35]])
-    # hecrl-collect makes the env with these arguments unless told otherwise.
+    # hecrl-collect makes the env with these arguments unless told otherwise; hecrl-eval evaluates in
+    # task mode, episode k on task 1 + k % 5 (the paper: 50 episodes per task).
     collection_env_kwargs = {"mode": "data_collection"}
+    evaluation_env_kwargs = {"mode": "task"}
+    evaluation_tasks = tasks.TASK_IDS
 
     def __init__(
         self,
