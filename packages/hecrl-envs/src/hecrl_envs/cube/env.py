@@ -291,23 +291,9 @@ class CubeEnv(UR5eEnv):
         diff = achieved.reshape(*achieved.shape[:-1], -1, 3) - desired.reshape(*desired.shape[:-1], -1, 3)
         return np.einsum("...i,...i->...", diff, diff) <= layout.SUCCESS_THRESHOLD**2
 
-    def compute_reward(self, achieved_goal, desired_goal, info=None):
-        """Vectorised reward: sparse 0 if every cube is placed else -1; step -(fraction not placed)."""
-        return self._reward(self.cube_success(achieved_goal, desired_goal))
-
-    def _reward(self, placed: np.ndarray) -> np.ndarray:
-        """Reward from the (..., n) per-cube success flags (shared by step and compute_reward)."""
-        if self.reward_type == "sparse":
-            return np.where(placed.all(axis=-1), 0.0, -1.0)
-        return placed.mean(axis=-1) - 1.0
-
-    def compute_terminated(self, achieved_goal, desired_goal, info=None):
-        """Vectorised like compute_reward: True where every cube is placed, if terminate_at_goal."""
-        placed = self.cube_success(achieved_goal, desired_goal).all(axis=-1)
-        return np.logical_and(self.terminate_at_goal, placed)
-
-    def compute_truncated(self, achieved_goal, desired_goal, info=None):
-        return False  # the TimeLimit wrapper truncates
+    def success_components(self, achieved_goal, desired_goal) -> np.ndarray:
+        """The components of the success test (and of compute_reward): one per cube."""
+        return self.cube_success(achieved_goal, desired_goal)
 
     def _info(self, placed: np.ndarray, moved: bool) -> dict:
         return {

@@ -57,8 +57,8 @@ def oracle_action(diff: np.ndarray, yaw_diff: float, gripper: float) -> np.ndarr
     return np.clip(action, -1.0, 1.0)
 
 
-class PickPlaceOracle:
-    """Grasp the cube, carry it above its target, put it down, release, retreat to a random final pose."""
+class RetreatingOracle:
+    """An oracle that ends by retreating to a random final pose, drawn (in ``arm_bounds``) at reset."""
 
     def __init__(self, rng: np.random.Generator, arm_bounds: np.ndarray):
         self.rng = rng
@@ -70,6 +70,10 @@ class PickPlaceOracle:
         self.steps = 0
         self.final_pos = self.rng.uniform(self.arm_bounds[0], self.arm_bounds[1])
         self.final_yaw = self.rng.uniform(-np.pi, np.pi)
+
+
+class PickPlaceOracle(RetreatingOracle):
+    """Grasp the cube, carry it above its target, put it down, release, retreat to a random final pose."""
 
     def act(self, s: ArmState, target_pos: np.ndarray, target_yaw: float) -> np.ndarray:
         eff = s.effector_pos

@@ -347,22 +347,6 @@ class SceneEnv(UR5eEnv):
         """(..., n + 4) bool: per cube, drawer, window, button 0, button 1."""
         return tasks.success_components(achieved_goal, desired_goal, self.num_cubes)
 
-    def compute_reward(self, achieved_goal, desired_goal, info=None):
-        """Vectorised: sparse 0 if every component holds else -1; step (satisfied - total) / total."""
-        return self._reward(self.success_components(achieved_goal, desired_goal))
-
-    def _reward(self, components: np.ndarray) -> np.ndarray:
-        if self.reward_type == "sparse":
-            return np.where(components.all(axis=-1), 0.0, -1.0)
-        return components.mean(axis=-1) - 1.0
-
-    def compute_terminated(self, achieved_goal, desired_goal, info=None):
-        done = self.success_components(achieved_goal, desired_goal).all(axis=-1)
-        return np.logical_and(self.terminate_at_goal, done)
-
-    def compute_truncated(self, achieved_goal, desired_goal, info=None):
-        return False  # the TimeLimit wrapper truncates
-
     def _info(self, components: np.ndarray, achieved: np.ndarray) -> dict:
         info = {
             "is_success": bool(components.all()),

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hecrl_envs.cube.oracles import nearest_symmetric_yaw, oracle_action
+from hecrl_envs.cube.oracles import RetreatingOracle, nearest_symmetric_yaw, oracle_action
 
 BUTTON_MAX_STEPS = 100
 BUTTON_ABOVE = np.array([0.0, 0.0, 0.06])
@@ -20,19 +20,8 @@ BUTTON_BELOW = np.array([0.0, 0.0, 0.022])
 BUTTON_ABOVE_Z = 0.16
 
 
-class ButtonOracle:
+class ButtonOracle(RetreatingOracle):
     """Press a button down until its state is the target, then rise and retreat."""
-
-    def __init__(self, rng: np.random.Generator, arm_bounds: np.ndarray):
-        self.rng = rng
-        self.arm_bounds = arm_bounds
-        self.done = True
-
-    def reset(self) -> None:
-        self.done = False
-        self.steps = 0
-        self.final_pos = self.rng.uniform(self.arm_bounds[0], self.arm_bounds[1])
-        self.final_yaw = self.rng.uniform(-np.pi, np.pi)
 
     def act(self, eff: np.ndarray, eff_yaw: float, top: np.ndarray, achieved: bool) -> np.ndarray:
         above_point = top + BUTTON_ABOVE
@@ -71,21 +60,14 @@ DRAWER = HandleSettings(above_offset=0.12, above_z=0.18, drag_gripper=-1.0, fina
 WINDOW = HandleSettings(above_offset=0.06, above_z=0.28, drag_gripper=1.0, final_z_min=0.3)
 
 
-class HandleOracle:
+class HandleOracle(RetreatingOracle):
     """Grab a drawer or window handle, drag it until the handle is at its target, rise and retreat."""
 
     def __init__(self, rng: np.random.Generator, arm_bounds: np.ndarray, settings: HandleSettings):
-        self.rng = rng
+        bounds = arm_bounds.copy()
+        bounds[0, 2] = max(bounds[0, 2], settings.final_z_min)  # the window's final pose stays high
+        super().__init__(rng, bounds)
         self.settings = settings
-        self.bounds = arm_bounds.copy()
-        self.bounds[0, 2] = max(self.bounds[0, 2], settings.final_z_min)
-        self.done = True
-
-    def reset(self) -> None:
-        self.done = False
-        self.steps = 0
-        self.final_pos = self.rng.uniform(self.bounds[0], self.bounds[1])
-        self.final_yaw = self.rng.uniform(-np.pi, np.pi)
 
     def act(
         self, eff: np.ndarray, eff_yaw: float, handle: np.ndarray, handle_yaw: float, target: np.ndarray

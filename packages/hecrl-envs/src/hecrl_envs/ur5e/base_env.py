@@ -225,6 +225,29 @@ class UR5eEnv(gym.Env):
             raise ValueError(f"action {a} contains NaN or inf; every component must be finite, in [-1, 1]")
         raise ValueError(f"action {a} is outside [-1, 1]; clip it (np.clip(action, -1, 1)) before stepping")
 
+    # ----- success and reward, from per-component success flags -----
+    def success_components(self, achieved_goal, desired_goal) -> np.ndarray:
+        """(..., components) bool: which parts of the goal hold (subclasses: cubes; Scene: also locks...)."""
+        raise NotImplementedError
+
+    def compute_reward(self, achieved_goal, desired_goal, info=None):
+        """Vectorised: sparse 0 if every component holds else -1; step (satisfied - total) / total."""
+        return self._reward(self.success_components(achieved_goal, desired_goal))
+
+    def _reward(self, components: np.ndarray) -> np.ndarray:
+        """Reward from the (..., k) component flags (shared by step and compute_reward)."""
+        if self.reward_type == "sparse":
+            return np.where(components.all(axis=-1), 0.0, -1.0)
+        return components.mean(axis=-1) - 1.0
+
+    def compute_terminated(self, achieved_goal, desired_goal, info=None):
+        """Vectorised like compute_reward: True where every component holds, if terminate_at_goal."""
+        done = self.success_components(achieved_goal, desired_goal).all(axis=-1)
+        return np.logical_and(self.terminate_at_goal, done)
+
+    def compute_truncated(self, achieved_goal, desired_goal, info=None):
+        return False  # the TimeLimit wrapper truncates
+
     # ----- rendering -----
     def render_views(self, views: list[int] | None = None) -> np.ndarray:
         """Camera images (views, H, W, 3) uint8 of the current state."""
