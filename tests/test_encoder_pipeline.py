@@ -223,6 +223,13 @@ def test_wrapper_matches_offline_encoding(latents, pixels):
     offline = dataset.episode(0)
     np.testing.assert_allclose(obs["observation"], offline["observations/observation"][0], atol=1e-5)
     np.testing.assert_allclose(obs["goal"], offline["observations/goal"][0], atol=1e-5)
+    # The views are encoded separately and concatenated, view 0 first.
+    frozen = FrozenEncoder(load_encoder(checkpoint)[0])
+    raw, _ = make_env(pixels.env_id, **pixels.env_kwargs).reset(seed=env_seed)
+    per_view = [
+        frozen.encode_images(raw["observation"][v : v + 1])[0] for v in range(len(raw["observation"]))
+    ]
+    np.testing.assert_allclose(obs["observation"], np.concatenate(per_view, axis=0), atol=1e-5)
     obs, *_ = env.step(offline["actions"][0])
     np.testing.assert_allclose(obs["observation"], offline["observations/observation"][1], atol=1e-5)
     np.testing.assert_array_equal(obs["achieved_goal"], offline["observations/achieved_goal"][1])
@@ -263,7 +270,7 @@ def test_agents_train_on_latents_and_evaluate_from_pixels(latents, tmp_path):
 
 
 # ----- encoder training -----
-@pytest.mark.parametrize("kind", ["vqvae", pytest.param("dlp", marks=[NO_DLP, pytest.mark.slow])])
+@pytest.mark.parametrize("kind", ["vqvae", pytest.param("dlp", marks=NO_DLP)])
 def test_encoder_training_resumes_exactly(kind, pixels, tmp_path):
     model_keys = [
         f"{kind}.{k}={','.join(map(str, v)) if isinstance(v, list) else v}" for k, v in TINY[kind].items()

@@ -82,6 +82,13 @@ def test_perceptual_loss_is_opt_in_and_never_downloads(tmp_path):
     assert not any("features" in k for k in model.state_dict())  # the frozen VGG is not saved
     loss, terms = model.loss(torch.rand(2, 3, 32, 32))
     assert "perceptual" in terms and np.isfinite(terms["perceptual"]) and loss.requires_grad
+    # A frozen encoder never needs the weights file: a checkpoint loads on a machine without it.
+    from hecrl_agents.encoders.base import load_encoder, save_checkpoint
+
+    save_checkpoint(tmp_path / "enc.pt", model)
+    weights.unlink()
+    frozen, _ = load_encoder(tmp_path / "enc.pt")
+    assert frozen.encode(torch.rand(1, 3, 32, 32)).shape == model.encode(torch.rand(1, 3, 32, 32)).shape
     bad = tmp_path / "other.pth"
     torch.save({"conv.weight": torch.zeros(1)}, bad)
     with pytest.raises(ValueError, match="is not a VGG16 state dict"):

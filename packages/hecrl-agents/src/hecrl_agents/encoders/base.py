@@ -123,7 +123,9 @@ def load_encoder(
             "train an encoder on this env's pixels (hecrl-train encoder dataset=...) "
             "or pass the right checkpoint"
         )
-    model = make_encoder(kind, checkpoint["config"])
+    config = dict(checkpoint["config"])
+    config.pop("perceptual_weights", None)  # a training-only loss: a frozen encoder never needs its file
+    model = make_encoder(kind, config)
     if expect_num_particles is not None:
         k = num_particles(model)
         if k != expect_num_particles:

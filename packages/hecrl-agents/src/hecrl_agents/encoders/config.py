@@ -134,8 +134,23 @@ def _model_config_class(model: str):
         raise ConfigError(f"model={model}: {error}") from error
 
 
+# DLPConfig fields for users of dlp.make_optimizer / stage_flags; hecrl-train encoder has its own keys.
+_TRAINER_OWNED = {
+    "lr": "lr",
+    "adam_eps": "adam_eps",
+    "lr_decay": "lr_decay",
+    "warmup_epochs": "warmup_steps",
+    "noisy_epochs": "noisy_steps",
+}
+
+
 def _set_model_key(config, key: str, value) -> None:
     name = key.split(".", 1)[1]
+    if key.startswith("dlp.") and name in _TRAINER_OWNED:
+        raise ConfigError(
+            f"{key} is not used by hecrl-train encoder, which schedules training itself: "
+            f"set {_TRAINER_OWNED[name]}=... instead"
+        )
     hints = typing.get_type_hints(type(config))
     fields = {f.name for f in dataclasses.fields(config)}
     if name not in fields:

@@ -1,9 +1,9 @@
 """Opt-in perceptual loss for the VQ-VAE from VGG16 weights the user provides (never downloaded).
 
 The distance is LPIPS-shaped (spec section 5.6): VGG16 features at relu1_2, relu2_2, relu3_3, relu4_3
-and relu5_3 of both images, each unit-normalised over channels, squared differences averaged over
-channels and positions, then averaged over the five layers with equal weights (LPIPS' learned 1x1
-layer weights are not used: they would be a second download). Inputs are in [-1, 1].
+and relu5_3 of both images, each unit-normalised over channels, squared differences summed over
+channels and averaged over positions, then averaged over the five layers with equal weights (LPIPS'
+learned 1x1 layer weights are not used: they would be a second download). Inputs are in [-1, 1].
 """
 
 from __future__ import annotations

@@ -39,7 +39,8 @@ from hecrl_agents.encoders.visualise import reconstruction_sheet, write_png
 from hecrl_data.dataset import Dataset
 
 # May change when a run resumes (they do not change the updates).
-FREE_KEYS = ("steps", "device", "log_every", "val_every", "image_every", "checkpoint_every", "image_count")
+# Keys a resumed run may change (the device may not: the noise generators' states are per device).
+FREE_KEYS = ("steps", "log_every", "val_every", "image_every", "checkpoint_every", "image_count")
 
 
 class EncoderTrainer:
@@ -206,8 +207,13 @@ class EncoderTrainer:
             generator.manual_seed(self.config.seed + 1)
             for start in range(0, len(self.val_images), self.config.batch_size):
                 chunk = self.val_images[start : start + self.config.batch_size]
+                # DLP: always the normal stage; warm-up's glimpse loss is on another scale, and a best.pt
+                # chosen by it would be a warm-up model.
+                stage = self.stage(self.step, generator)
+                if stage:
+                    stage.update(warmup=False, noisy=False)
                 with autocast(self.precision, self.device):
-                    _, terms = self.model.loss(self._tensor(chunk), **self.stage(self.step, generator))
+                    _, terms = self.model.loss(self._tensor(chunk), **stage)
                 for k, v in terms.items():
                     totals[k] = totals.get(k, 0.0) + v * len(chunk)
                 count += len(chunk)

@@ -253,7 +253,7 @@ class VQVAE(nn.Module):
         self.quantizer = VectorQuantizer(cfg.codebook_size, cfg.embed_dim, cfg.beta)
         self.post_quant_conv = nn.Conv2d(cfg.embed_dim, cfg.z_channels, 1)
         self.decoder = Decoder(cfg)
-        self._perceptual = None  # built on first use; never part of the state dict
+        self._perceptual = None  # never part of the state dict (load_encoder drops it for frozen use)
         if cfg.perceptual_weights is not None:
             from hecrl_agents.encoders.perceptual import PerceptualLoss
 
