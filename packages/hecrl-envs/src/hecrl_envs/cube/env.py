@@ -357,15 +357,10 @@ class CubeEnv(UR5eEnv):
         d.mocap_pos[self._marker_mocaps] = goal
         d.mocap_quat[self._marker_mocaps] = [quat_of_yaw(yaw) for yaw in goal_yaws]
         mujoco.mj_forward(m, d)
-        for _ in range(2):
-            self._simulate(rng.uniform(-1.0, 1.0, 5))
-        self._goal_obs = self._observe_modality()
-        goal_frame = self.render_views([0])[0] if self.render_mode == "rgb_array" else None
+        goal_frame = self._record_goal()
 
         # Then the initial state, independent of the goal.
-        d.qpos[:], d.qvel[:] = qpos0, qvel0
-        d.time = 0.0
-        self._random_arm_pose()
+        self._restart(qpos0, qvel0)
         self._set_cube_poses(
             np.column_stack([layout.sample_free_xy(rng, n), np.full(n, layout.TABLE_Z)]),
             rng.uniform(0, 2 * np.pi, n),

@@ -403,15 +403,10 @@ class SceneEnv(UR5eEnv):
         self.desired = goal.vector()
         self._random_arm_pose()
         self._set_configuration(goal, goal_yaws)
-        for _ in range(2):
-            self._control_step(rng.uniform(-1.0, 1.0, 5))
-        self._goal_obs = self._observe_modality()
-        goal_frame = self.render_views([0])[0] if self.render_mode == "rgb_array" else None
+        goal_frame = self._record_goal()
 
         # Then the start: the initial configuration (task starts jittered by up to 1 cm).
-        d.qpos[:], d.qvel[:] = qpos0, qvel0
-        d.time = 0.0
-        self._random_arm_pose()
+        self._restart(qpos0, qvel0)
         if task is not None:
             cubes = np.array(init.cubes)
             cubes[:, :2] += rng.uniform(-0.01, 0.01, size=(n, 2))

@@ -195,6 +195,28 @@ class UR5eEnv(gym.Env):
         mujoco.mj_step(self.model, self.data, nstep=N_SUBSTEPS)
         mujoco.mj_rnePostConstraint(self.model, self.data)  # contact forces for gripper_contact
 
+    def _control_step(self, action: np.ndarray) -> None:
+        """One env step's simulation; subclasses add what follows the physics (Scene: button toggles)."""
+        self._simulate(action)
+
+    def _observe_modality(self) -> np.ndarray:
+        """The observation (state array or camera images) of the current state."""
+        raise NotImplementedError
+
+    def _record_goal(self) -> np.ndarray | None:
+        """With the goal scene set: two random actions to let it settle (as the reference), then store the
+        goal observation; returns the front view for videos when render_mode is 'rgb_array'."""
+        for _ in range(2):
+            self._control_step(self.np_random.uniform(-1.0, 1.0, 5))
+        self._goal_obs = self._observe_modality()
+        return self.render_views([0])[0] if self.render_mode == "rgb_array" else None
+
+    def _restart(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Back to the saved reset state with the clock at 0 and a new random arm pose (the episode start)."""
+        self.data.qpos[:], self.data.qvel[:] = qpos, qvel
+        self.data.time = 0.0
+        self._random_arm_pose()
+
     def _random_arm_pose(self, bounds: np.ndarray | None = None) -> None:
         """Put the arm at a uniformly random effector position and yaw (IK from the home pose)."""
         bounds = self.arm_sampling_bounds if bounds is None else bounds
