@@ -38,6 +38,18 @@ class EvalConfig:
     """Episodes recorded as mp4 (the first ones), goal shown beside the observation."""
     env_id: str | None = None
     """Evaluate on another ID (e.g. a generalisation variant); None = the dataset's."""
+    num_envs: int | None = None
+    """Env worker processes running episodes in parallel; None = the CPU cores (at most episodes)."""
+    video_size: int = 384
+    """Height of the video's camera frames (the agent's observations keep the env's image_size)."""
+    redraw_solved: bool = False
+    """Redraw (deterministically) tasks whose goal already holds at reset; off: the paper's protocol."""
+    policy_threads: int | None = None
+    """Torch threads of the policy process while evaluating; None = leave the process's setting."""
+    start_method: str = "auto"
+    """How env workers start: auto (fork where safe, else forkserver), fork, forkserver or spawn."""
+    worker_timeout: float | None = 600.0
+    """Seconds one reset or step of the env workers may take before evaluation stops; None = no limit."""
 
 
 @dataclass

@@ -120,6 +120,16 @@ def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, out_dim))
 
 
+def row_noise(generator, rows: int, shape: tuple[int, ...], device) -> torch.Tensor:
+    """Standard normal noise (rows, *shape): from one generator (or torch's global one), or row by row from
+    a sequence of one generator per row, so that each row's noise depends on its own generator alone."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn((rows, *shape), device=device, generator=generator)
+    if len(generator) != rows:
+        raise ValueError(f"{len(generator)} generators for {rows} rows; pass one per row (or a single one)")
+    return torch.stack([torch.randn(shape, device=device, generator=gen) for gen in generator])
+
+
 @dataclass
 class DiffuserConfig:
     """The Subgoal Diffuser (defaults: the paper's)."""
@@ -200,7 +210,9 @@ class SubgoalDiffuser(nn.Module):
 
     @torch.no_grad()
     def sample(self, s: torch.Tensor, g: torch.Tensor, num_samples: int, generator=None) -> torch.Tensor:
-        """``num_samples`` subgoal candidates per row of (s, g): (B, N, M, F), one batched reverse chain."""
+        """``num_samples`` subgoal candidates per row of (s, g): (B, N, M, F), one batched reverse chain.
+
+        ``generator``: one torch.Generator, or one per row (see ``row_noise``)."""
         self._check(s, g)
         if num_samples < 1:
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
@@ -208,12 +220,13 @@ class SubgoalDiffuser(nn.Module):
         b, m, f = s.shape
         s = s.repeat_interleave(num_samples, dim=0)
         g = g.repeat_interleave(num_samples, dim=0)
-        x = torch.randn((b * num_samples, m, f), device=s.device, generator=generator)
+        x = row_noise(generator, b, (num_samples, m, f), s.device).view(b * num_samples, m, f)
         for step in reversed(range(sch.steps)):
             t = torch.full((1,), step, device=s.device, dtype=torch.long)  # one step for all rows
             eps = self.denoiser(torch.stack([s, x, g], dim=1), t)[:, 1].float()
             x0 = sch.sqrt_recip_abar[step] * x - sch.sqrt_recip_abar_minus_one[step] * eps
             x = sch.posterior_mean_coef_x0[step] * x0 + sch.posterior_mean_coef_xt[step] * x
             if step > 0:
-                x = x + sch.posterior_std[step] * torch.randn(x.shape, device=s.device, generator=generator)
+                noise = row_noise(generator, b, (num_samples, m, f), s.device).view(x.shape)
+                x = x + sch.posterior_std[step] * noise
         return x.view(b, num_samples, m, f)

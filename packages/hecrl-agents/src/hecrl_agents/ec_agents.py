@@ -60,7 +60,7 @@ class SGIQLConfig:
     strict_ties: bool = False
     """The paper's tie rules (keep V(s, g~) > R; fall back when V(g~, g) <= V(s, g)) instead of the code's."""
     sample_seed: int = 0
-    """Seeds the diffusion noise at test time (re-seeded at every full reset)."""
+    """Seeds the diffusion noise at test time: episode k draws from a stream of (sample_seed, k)."""
 
     def check(self) -> None:
         if self.generator not in GENERATORS:
@@ -72,6 +72,8 @@ class SGIQLConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_subgoals < 0:
             raise ValueError(f"num_subgoals must be >= 0, got {self.num_subgoals}")
+        if self.sample_seed < 0:
+            raise ValueError(f"sample_seed must be >= 0, got {self.sample_seed}")
         if not self.train_agent and self.generator == "awr":
             raise ValueError(
                 "train_agent=False needs generator=diffusion (AWR weights come from the agent's V)"
@@ -204,31 +206,31 @@ class ECSGIQL(ECIQL):
         return self._noise
 
     # ----- acting -----
-    def reset_episode(self, rows=None) -> None:
-        super().reset_episode(rows)
-        if (
-            rows is None
-            or getattr(self, "_count", None) is None
-            or np.max(rows, initial=-1) >= len(self._count)
-        ):
-            self._count = None  # subgoals generated so far, per env
-            self._sample_generator = None  # re-seeded on the next act()
-        else:
-            self._count[np.asarray(rows)] = 0
+    def _size_rows(self, size: int) -> None:
+        super()._size_rows(size)
+        self._count = np.zeros(size, dtype=np.int64)  # subgoals generated so far, per env row
+
+    def _restart_rows(self, rows: np.ndarray, episodes: np.ndarray) -> None:
+        super()._restart_rows(rows, episodes)
+        self._count[rows] = 0
 
     @torch.no_grad()
-    def propose_subgoals(self, s: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    def propose_subgoals(self, s: torch.Tensor, g: torch.Tensor, rows=None) -> tuple[torch.Tensor, dict]:
         """One subgoal per row of normalised (s, g), (R, M, F): Algorithm 1 over N diffusion samples
-        (one batched reverse chain and one batched value call), or the AWR model's output."""
+        (one batched reverse chain and one batched value call), or the AWR model's output.
+
+        Each env row draws its candidates from its own generator, seeded from (``sample_seed``, the row's
+        episode number; ``rows``: the env rows, default 0..R-1), so an episode's subgoals do not depend on
+        the other rows of the batch."""
         cfg = self.sgiql
         if cfg.generator == "awr":
             with self.autocast():
                 return self.subgoal_model(s, g).float(), {}
-        if self._sample_generator is None or self._sample_generator.device != s.device:
-            self._sample_generator = torch.Generator(s.device).manual_seed(cfg.sample_seed)
+        rows = self._acting_rows(len(s), None) if rows is None else np.asarray(rows)
+        generators = self._row_generators(rows, cfg.sample_seed, s.device)
         n = cfg.num_samples
         with self.autocast():
-            candidates = self.subgoal_model.sample(s, g, n, generator=self._sample_generator).float()
+            candidates = self.subgoal_model.sample(s, g, n, generator=generators).float()
             if n == 1 and not cfg.use_filter:
                 return candidates[:, 0], {"index": torch.zeros(len(s), dtype=torch.long, device=s.device)}
             flat = candidates.flatten(0, 1)  # (R N, M, F)
@@ -252,30 +254,34 @@ class ECSGIQL(ECIQL):
         return chosen, info
 
     @torch.no_grad()
-    def act(self, observation, goal) -> np.ndarray:
-        """pi(s, current subgoal); a new subgoal every ``subgoal_interval`` steps, ``num_subgoals`` in all."""
+    def act(self, observation, goal, rows=None) -> np.ndarray:
+        """pi(s, current subgoal); a new subgoal every ``subgoal_interval`` steps, ``num_subgoals`` in all.
+
+        Per env row (``rows``: which rows the batch holds, default all); every row whose subgoal is due
+        this step goes into one ``propose_subgoals`` call. ``last_selection`` then holds its diagnostics,
+        ``rows`` being the env rows that got a generated subgoal."""
         cfg = self.sgiql
         s, g = self.prepare(observation), self.prepare(goal)
-        if self._t is None or self._subgoal is None or self._subgoal.shape != g.shape:
-            self._t = np.zeros(len(s), dtype=np.int64)
-            self._count = np.zeros(len(s), dtype=np.int64)
-            self._subgoal = g.clone()
-        refresh = self._t % cfg.subgoal_interval == 0
+        rows = self._acting_rows(len(s), rows)
+        t, count = self._t[rows], self._count[rows]
+        index = torch.as_tensor(rows, device=s.device)
+        subgoal = self._subgoal_rows(g)[index]
+        refresh = np.flatnonzero(t % cfg.subgoal_interval == 0)
         self.last_selection = {}
-        if refresh.any():
-            rows = np.flatnonzero(refresh)
-            use_goal = cfg.disable_subgoals | (self._count[rows] >= cfg.num_subgoals)
-            new = g[rows].clone()
-            generate = rows[~use_goal]
+        if len(refresh):
+            use_goal = cfg.disable_subgoals | (count[refresh] >= cfg.num_subgoals)
+            subgoal[torch.as_tensor(refresh, device=s.device)] = g[torch.as_tensor(refresh, device=s.device)]
+            generate = refresh[~use_goal]
             if len(generate):
-                proposal, info = self.propose_subgoals(s[generate], g[generate])
-                new[torch.as_tensor(~use_goal, device=s.device)] = proposal
-                self.last_selection = {"rows": generate, **info}
-            self._subgoal[torch.as_tensor(rows, device=s.device)] = new
-            self._count[rows] += 1
-        self._t += 1
+                at = torch.as_tensor(generate, device=s.device)
+                proposal, info = self.propose_subgoals(s[at], g[at], rows[generate])
+                subgoal[at] = proposal
+                self.last_selection = {"rows": rows[generate], **info}
+            self._count[rows[refresh]] += 1
+        self._subgoal[index] = subgoal
+        self._t[rows] += 1
         with self.autocast():
-            return self.actor(s, self._subgoal).float().cpu().numpy()
+            return self.actor(s, subgoal).float().cpu().numpy()
 
     def current_subgoals(self) -> np.ndarray | None:
         """The subgoals the agent is heading for, unnormalised to observation units (B, M, F)."""

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from hecrl_agents.diffusion import AdaLNTransformer, CosineSchedule, sinusoidal_embedding
+from hecrl_agents.acting import RowActing
+from hecrl_agents.diffusion import AdaLNTransformer, CosineSchedule, row_noise, sinusoidal_embedding
 from hecrl_agents.iql import FUSED_ADAM
 
 OBS_KEY = "observations/observation"
@@ -142,7 +143,7 @@ def _limits(low, high, name: str, size: int) -> tuple[torch.Tensor, torch.Tensor
     return torch.where(constant, low - 1, low), torch.where(constant, high + 1, high)
 
 
-class ECDiffuser(nn.Module):
+class ECDiffuser(RowActing, nn.Module):
     """The EC-Diffuser agent: ``update`` on ``WindowSampler`` batches, ``act`` / ``predict`` by MPC."""
 
     def __init__(
@@ -181,7 +182,6 @@ class ECDiffuser(nn.Module):
         self.num_updates = 0
         self._train_rng: torch.Generator | None = None
         self._train_rng_state: dict | None = None  # from a checkpoint, applied when the generator is made
-        self._sample_rng: torch.Generator | None = None
 
     @classmethod
     def from_dataset(
@@ -232,19 +232,18 @@ class ECDiffuser(nn.Module):
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
 
     def _generator(self, kind: str) -> torch.Generator:
-        """The training-noise or test-time-noise generator on the agent's device (made on first use)."""
-        attr = "_train_rng" if kind == "train" else "_sample_rng"
-        gen = getattr(self, attr)
+        """The training-noise generator on the agent's device (made on first use; test-time noise comes
+        from one generator per episode, ``hecrl_agents.acting``)."""
+        if kind != "train":
+            raise ValueError(f"kind={kind!r}: only the training noise has a shared generator")
+        gen = self._train_rng
         if gen is None or gen.device.type != self.device.type:
-            if kind == "train":
-                gen = torch.Generator(self.device).manual_seed(self.seed + self.num_updates)
-                saved = self._train_rng_state
-                if saved is not None and saved["device"] == self.device.type:
-                    gen.set_state(saved["state"].cpu())  # a map_location may have moved it
-                self._train_rng_state = None
-            else:
-                gen = torch.Generator(self.device).manual_seed(self.seed + _SAMPLE_SEED_OFFSET)
-            setattr(self, attr, gen)
+            gen = torch.Generator(self.device).manual_seed(self.seed + self.num_updates)
+            saved = self._train_rng_state
+            if saved is not None and saved["device"] == self.device.type:
+                gen.set_state(saved["state"].cpu())  # a map_location may have moved it
+            self._train_rng_state = None
+            self._train_rng = gen
         return gen
 
     @staticmethod
@@ -309,24 +308,25 @@ class ECDiffuser(nn.Module):
                 torch._foreach_lerp_(ema, online, 1.0 - cfg.ema_decay)
         self.num_updates += 1
 
-    # ----- acting -----
-    def reset_episode(self, rows=None) -> None:
-        """At a reset of every env (``rows`` None): reseed the test-time noise, so evaluations repeat.
-        One generator serves the whole batch of envs, so a partial reset leaves it running."""
-        if rows is None:
-            self._sample_rng = None
-
+    # ----- acting (reset_episode and the per-row state: hecrl_agents.acting) -----
     @torch.no_grad()
-    def plan(self, observation, goal, model: nn.Module | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """One reverse chain per row: normalised actions (B, H, A) and entities (B, H, M, F)."""
+    def plan(
+        self, observation, goal, model: nn.Module | None = None, rows=None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One reverse chain per row: normalised actions (B, H, A) and entities (B, H, M, F). Each env row
+        (``rows``, default all) draws its noise from its episode's own generator (seed + 7919, episode)."""
         state, goal = self.normalise_observations(observation), self.normalise_observations(goal)
         if state.shape != goal.shape:
             raise ValueError(f"observation {tuple(state.shape)} and goal {tuple(goal.shape)} differ in shape")
         model = self.ema if model is None else model
-        sch, gen, cfg = self.schedule, self._generator("sample"), self.config
+        sch, cfg = self.schedule, self.config
         b, m, f = state.shape
-        act = torch.randn((b, cfg.horizon, self.action_dim), device=self.device, generator=gen)
-        ent = torch.randn((b, cfg.horizon, m, f), device=self.device, generator=gen)
+        rows = self._acting_rows(b, rows)
+        gen = self._row_generators(rows, self.seed + _SAMPLE_SEED_OFFSET, self.device)
+        self._t[rows] += 1
+        act_shape, ent_shape = (cfg.horizon, self.action_dim), (cfg.horizon, m, f)
+        act = row_noise(gen, b, act_shape, self.device)
+        ent = row_noise(gen, b, ent_shape, self.device)
         ent = self._condition(ent, state, goal)
         for step in reversed(range(sch.steps)):
             t = torch.full((b,), step, device=self.device, dtype=torch.long)
@@ -339,16 +339,17 @@ class ECDiffuser(nn.Module):
             act, ent = c0 * x0_act + ct * act, c0 * x0_ent + ct * ent
             if step > 0:
                 std = sch.posterior_std[step]
-                act = act + std * torch.randn(act.shape, device=self.device, generator=gen)
-                ent = ent + std * torch.randn(ent.shape, device=self.device, generator=gen)
+                act = act + std * row_noise(gen, b, act_shape, self.device)
+                ent = ent + std * row_noise(gen, b, ent_shape, self.device)
             ent = self._condition(ent, state, goal)
         return act, ent
 
     @torch.no_grad()
-    def act(self, observation, goal) -> np.ndarray:
+    def act(self, observation, goal, rows=None) -> np.ndarray:
         """Slot 0's action of a fresh plan per row of (observation, goal), each (B, M, F): clipped to
-        [-1, 1] in normalised space (the reference), unnormalised, then clipped to the [-1, 1] action box."""
-        actions, _ = self.plan(observation, goal)
+        [-1, 1] in normalised space (the reference), unnormalised, then clipped to the [-1, 1] action box.
+        ``rows``: the env rows of the batch (default all; see ``reset_episode``)."""
+        actions, _ = self.plan(observation, goal, rows=rows)
         executed = self.unnormalise_actions(actions[:, 0].clamp(-1, 1)).clamp(-1, 1)
         return executed.cpu().numpy()
 
@@ -360,8 +361,8 @@ class ECDiffuser(nn.Module):
         """
         obs, goal = np.asarray(observation["observation"]), np.asarray(observation["goal"])
         single = obs.ndim == 2
-        if episode_start is not None and np.all(episode_start):
-            self.reset_episode()
+        if episode_start is not None and np.any(episode_start):
+            self.reset_episode(np.flatnonzero(np.atleast_1d(episode_start)))
         actions = self.act(obs[None] if single else obs, goal[None] if single else goal)
         return (actions[0] if single else actions), None
 

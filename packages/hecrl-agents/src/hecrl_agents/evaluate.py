@@ -1,15 +1,22 @@
-"""Evaluation through Gymnasium, as the paper scores it, and ``hecrl-eval``.
+"""Evaluation through Gymnasium, as the paper scores it, over a vector of envs; and ``hecrl-eval``.
 
-Each episode resets with a fixed seed, runs to the step limit (never stopping at the goal) and is
-scored by the *last* step's info: ``is_success``, ``success_fraction`` (and ``final_coverage`` where the
-env reports it). Also the return and the interaction rate. The first episodes are recorded as mp4:
-the env's front view with the goal frame beside it.
+Episode k resets with seed ``eval.seed + k`` (Scene: task 1 + k % 5), runs to the step limit (never
+stopping at the goal) and is scored by the *last* step's info: ``is_success``, ``success_fraction`` (and
+``final_coverage`` or ``subtask_progress`` where the env reports them), plus the return and the
+interaction rate. The episodes run in ``eval.num_envs`` env worker processes (Gymnasium's
+``AsyncVectorEnv``, ``hecrl_agents.episodes``); every step makes one batched policy call for all live
+envs, and every per-episode random stream of the agent is seeded by the episode number, so the results do
+not depend on ``num_envs``. The first ``eval.videos`` episodes are recorded by the workers that run them:
+the front view at ``eval.video_size`` px with the agent's current subgoal (ghost cubes, or the decoded
+subgoal of an image agent beside it) and the goal frame.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import time
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
@@ -18,8 +25,11 @@ import torch
 from tqdm import tqdm
 
 from hecrl_agents.config import ConfigError, EvalConfig, parse_overrides, set_key
+from hecrl_agents.episodes import EpisodeVector, cpu_count, env_creator
 from hecrl_agents.malloc import tune_malloc
-from hecrl_data.envs import make_env
+from hecrl_data.eval_envs import EpisodePlan
+
+ID_KEYS = ("episode", "seed", "task_id")  # per-episode entries that are not averaged
 
 
 def evaluate(
@@ -33,105 +43,208 @@ def evaluate(
 ) -> dict:
     """Run ``config.episodes`` episodes of ``agent`` and return the averaged final-step metrics.
 
-    ``encoder``: the ``encoder`` entry of a latent dataset's metadata; the pixel env is then wrapped so
-    the agent sees latents (``encoder_checkpoint`` overrides the recorded checkpoint path).
-    Videos show the front view and the goal frame; for agents with subgoals on envs that can draw them
-    (``env.unwrapped.render_subgoal``, the state cube envs) the current subgoal appears as ghost cubes,
-    and on encoded envs the decoded subgoal is shown beside the camera image.
+    ``encoder``: the ``encoder`` entry of a latent dataset's metadata; the pixel envs' images are then
+    encoded in the policy process, every live env's in one call per step (``encoder_checkpoint``
+    overrides the recorded checkpoint path).
 
     An env may declare how it is evaluated: ``evaluation_env_kwargs`` override the dataset's kwargs (Scene
     data come from random scenes, its evaluation is in task mode), and with ``evaluation_tasks`` episode k
     resets with ``options={"task_id": tasks[k % len(tasks)]}``; the metrics then add ``success_task_<id>``.
+    ``metrics.json`` (in ``out``) holds the means, every episode's numbers, and the wall time.
     """
-    kwargs = dict(env_kwargs)
-    if config.max_steps is not None:
-        kwargs["max_episode_steps"] = config.max_steps
-    env = make_env(env_id, render_mode="rgb_array", **kwargs)
-    evaluation_kwargs = getattr(env.unwrapped, "evaluation_env_kwargs", None) or {}
-    if any(kwargs.get(key) != value for key, value in evaluation_kwargs.items()):
-        env.close()
-        env = make_env(env_id, render_mode="rgb_array", **{**kwargs, **evaluation_kwargs})
-    tasks = tuple(getattr(env.unwrapped, "evaluation_tasks", None) or ())
-    drawer = env.unwrapped
-    if encoder is not None:
-        from hecrl_agents.encoders.wrapper import encoded_env
-
-        device = str(getattr(getattr(agent, "normalizer", None), "mean", torch.zeros(0)).device)
-        env = drawer = encoded_env(env, encoder, checkpoint=encoder_checkpoint, device=device)
-    draw_subgoals = hasattr(agent, "current_subgoals") and hasattr(drawer, "render_subgoal")
-    per_episode = []
-    for k in tqdm(range(config.episodes), desc="evaluating", unit="episode", leave=False):
-        record = out is not None and k < config.videos
-        options = {"task_id": tasks[k % len(tasks)]} if tasks else None
-        obs, info = env.reset(seed=config.seed + k, options=options)
-        task_id = info.get("task_id")
-        agent.reset_episode()
-        goal_frame = info.get("goal_frame")
-        frames, subgoal = [], None
-        total, moved, steps, generated, fallbacks = 0.0, 0, 0, 0, 0
-        while True:
-            action = agent.act(obs["observation"][None], obs["goal"][None])[0]
-            selection = getattr(agent, "last_selection", None) or {}
-            if "fallback" in selection:
-                generated += 1
-                fallbacks += int(selection["fallback"].sum())
-            if record:  # the subgoal the agent acts toward, on the state it acts in
-                subgoal = agent.current_subgoals()[0] if draw_subgoals else None
-                frames.append(_frame(env, goal_frame, subgoal, drawer))
-            obs, reward, terminated, truncated, info = env.step(action)
-            total += float(reward)
-            moved += bool(info.get("was_agent_object_interaction", False))
-            steps += 1
-            if terminated or truncated:
-                break
-        result = {
-            "success": float(info.get("is_success", 0.0)),
-            "success_fraction": float(info.get("success_fraction", 0.0)),
-            "return": total,
-            "interaction_rate": moved / steps,
-            "steps": steps,
-        }
-        if "final_coverage" in info:
-            result["final_coverage"] = float(info["final_coverage"])
-        if "subtask_progress" in info:
-            result["subtask_progress"] = float(info["subtask_progress"])
-        if tasks:
-            result["task_id"] = int(task_id)
-        if generated:
-            result["subgoal_fallback_rate"] = fallbacks / generated
-        per_episode.append(result)
-        if record:
-            # the final state; an encoded env keeps the last subgoal panel so every frame has one width
-            frames.append(_frame(env, goal_frame, subgoal if encoder is not None else None, drawer))
-            _write_video(out / f"episode_{k:03d}.mp4", frames, env.metadata.get("render_fps", 20))
-    env.close()
-    keys = dict.fromkeys(key for r in per_episode for key in r if key != "task_id")
-    metrics = {key: float(np.mean([r[key] for r in per_episode if key in r])) for key in keys}
-    for task in tasks:
-        done = [r["success"] for r in per_episode if r["task_id"] == task]
-        if done:
-            metrics[f"success_task_{task}"] = float(np.mean(done))
-    metrics["episodes"] = len(per_episode)
+    started = time.perf_counter()
+    if config.episodes < 1:
+        raise ConfigError(f"eval.episodes={config.episodes}: evaluate at least one episode")
+    kwargs, tasks = evaluation_env(env_id, env_kwargs, config.max_steps)
+    num_envs = resolve_num_envs(config.num_envs, config.episodes)
+    recorders = min(config.videos, num_envs) if out is not None else 0
+    plan = EpisodePlan(
+        seed=config.seed,
+        tasks=tasks,
+        redraw_solved=config.redraw_solved,
+        video_dir=str(out) if recorders else None,
+        videos=config.videos if recorders else 0,
+    )
+    vector = EpisodeVector(
+        env_id,
+        kwargs,
+        plan,
+        num_envs,
+        recorders,
+        config.video_size,
+        config.start_method,
+        config.worker_timeout,
+    )
+    with vector, policy_threads(config.policy_threads):
+        policy = VectorPolicy(agent, vector, encoder, encoder_checkpoint)
+        per_episode = run_episodes(vector, policy, config.episodes)
+    seconds = time.perf_counter() - started
+    metrics = summarise(per_episode, tasks)
+    metrics.update(num_envs=num_envs, eval_seconds=seconds, episodes_per_second=len(per_episode) / seconds)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "metrics.json").write_text(json.dumps({"mean": metrics, "episodes": per_episode}, indent=2))
     return metrics
 
 
-def _frame(env, goal_frame, subgoal=None, drawer=None) -> np.ndarray:
-    drawer = env.unwrapped if drawer is None else drawer
-    frame = env.render() if subgoal is None else drawer.render_subgoal(subgoal, views=[0])[0]
-    if goal_frame is None:
-        return frame
-    gap = np.full((frame.shape[0], 4, 3), 255, dtype=np.uint8)
-    return np.concatenate([frame, gap, goal_frame], axis=1)
+def evaluation_env(env_id: str, env_kwargs: dict, max_steps: int | None) -> tuple[dict, tuple[int, ...]]:
+    """The kwargs the evaluation envs are made with, and the env's evaluation tasks (if it has any)."""
+    kwargs = dict(env_kwargs)
+    if max_steps is not None:
+        kwargs["max_episode_steps"] = max_steps
+    creator = env_creator(env_id)
+    kwargs.update(getattr(creator, "evaluation_env_kwargs", None) or {})
+    return kwargs, tuple(getattr(creator, "evaluation_tasks", None) or ())
 
 
-def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
-    import imageio.v3 as iio
+def resolve_num_envs(num_envs: int | None, episodes: int) -> int:
+    """``eval.num_envs`` (None: the CPU cores), at most ``episodes``."""
+    if num_envs is not None and num_envs < 1:
+        raise ConfigError(f"eval.num_envs={num_envs}: give at least 1 env worker (or None: one per core)")
+    return max(1, min(num_envs or cpu_count(), episodes))
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, np.stack(frames), fps=fps, codec="libx264", macro_block_size=1)
+
+@contextmanager
+def policy_threads(threads: int | None):
+    """Torch's intra-op threads set to ``threads`` for the block (None: unchanged)."""
+    if threads is None:
+        yield
+        return
+    if threads < 1:
+        raise ConfigError(f"eval.policy_threads={threads}: give at least 1 thread (or None)")
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def run_episodes(vector: EpisodeVector, policy: VectorPolicy, episodes: int) -> list[dict]:
+    """Episodes 0..episodes-1 on the vector's workers: each worker takes the next episode when its own
+    ends; every step one batched policy call for the live workers. Returns one result per episode."""
+    pending = iter(range(episodes))
+    results: dict[int, dict] = {}
+    starts = {}
+    space = vector.single_action_space
+    obs = start_episodes(vector, policy, {w: next(pending) for w in range(vector.num_envs)}, starts)
+    with tqdm(total=episodes, desc="evaluating", unit="episode", leave=False) as bar:
+        while vector.live.any():
+            rows = np.flatnonzero(vector.live)
+            actions = np.zeros((vector.num_envs, *space.shape), dtype=space.dtype)
+            actions[rows] = policy.act(obs, rows)
+            recorded = vector.live & (vector.episodes < vector.plan.videos)
+            if recorded.any():
+                vector.set_overlay(
+                    [policy.overlay(w) if recorded[w] else None for w in range(vector.num_envs)]
+                )
+            episode_of = vector.episodes.copy()
+            obs, finished = vector.step(actions)
+            for worker, result in finished.items():
+                k = int(episode_of[worker])
+                seed, at_reset = starts.pop(k)
+                results[k] = {
+                    "episode": k,
+                    "seed": seed,
+                    **tidy(result),
+                    **at_reset,
+                    **policy.episode_stats(worker),
+                }
+            bar.update(len(finished))
+            following = {w: e for w in finished if (e := next(pending, None)) is not None}
+            if following:
+                obs = start_episodes(vector, policy, following, starts)
+    return [results[k] for k in range(episodes)]
+
+
+def start_episodes(vector: EpisodeVector, policy: VectorPolicy, assignment: dict, starts: dict) -> dict:
+    """Start ``assignment`` {worker: episode}; note each episode's seed and what held at its reset
+    (the goal already, and how often it was redrawn) in ``starts``."""
+    obs, infos = vector.start(assignment)
+    rows = np.array(list(assignment))
+    policy.begin(rows, np.array(list(assignment.values())), obs)
+    for worker, episode in assignment.items():
+        at_reset = {"solved_at_reset": float(infos["solved_at_reset"][worker])}
+        if vector.plan.redraw_solved:
+            at_reset["redraws"] = int(infos["redraws"][worker])
+        starts[episode] = (int(infos["episode_seed"][worker]), at_reset)
+    return obs
+
+
+def tidy(result: dict) -> dict:
+    """Integers where the quantity is one (the workers send floats)."""
+    return {k: int(v) if k in ("steps", "task_id") else v for k, v in result.items()}
+
+
+def summarise(per_episode: list[dict], tasks: tuple[int, ...]) -> dict:
+    """Means over episodes of every per-episode number (and per task where the env has tasks)."""
+    keys = dict.fromkeys(key for r in per_episode for key in r if key not in ID_KEYS)
+    metrics = {key: float(np.mean([r[key] for r in per_episode if key in r])) for key in keys}
+    for task in tasks:
+        done = [r["success"] for r in per_episode if r.get("task_id") == task]
+        if done:
+            metrics[f"success_task_{task}"] = float(np.mean(done))
+    metrics["episodes"] = len(per_episode)
+    return metrics
+
+
+class VectorPolicy:
+    """The agent as the evaluation loop drives it: per step one batched ``act`` for the live env rows
+    (``act(observation, goal, rows=...)``, whose episode state is per row), the camera images of image
+    agents encoded in one call, and what each recorded episode's video shows of the agent's subgoal."""
+
+    def __init__(
+        self, agent, vector: EpisodeVector, encoder: dict | None = None, checkpoint: str | None = None
+    ):
+        self.agent = agent
+        self.encoder = None
+        if encoder is not None:
+            from hecrl_agents.encoders.wrapper import BatchEncoder, frozen_encoder
+
+            device = str(getattr(getattr(agent, "normalizer", None), "mean", torch.zeros(0)).device)
+            frozen = frozen_encoder(encoder, checkpoint=checkpoint, device=device)
+            self.encoder = BatchEncoder(frozen, vector.num_envs, vector.envs.single_observation_space)
+        self.draws_subgoals = hasattr(agent, "current_subgoals")
+        self._generated = np.zeros(vector.num_envs, dtype=np.int64)  # subgoal selections per env row
+        self._fallbacks = np.zeros(vector.num_envs, dtype=np.int64)  # ... that fell back to the goal
+        self._subgoals = None
+
+    def begin(self, rows: np.ndarray, episodes: np.ndarray, obs: dict) -> None:
+        self.agent.reset_episode(rows, episodes)
+        self._generated[rows] = 0
+        self._fallbacks[rows] = 0
+        if self.encoder is not None:
+            self.encoder.begin(rows, obs["goal"][rows])
+
+    def act(self, obs: dict, rows: np.ndarray) -> np.ndarray:
+        if self.encoder is not None:
+            observation, goal = self.encoder.encode(obs["observation"][rows], rows)
+        else:
+            observation, goal = obs["observation"][rows], obs["goal"][rows]
+        actions = self.agent.act(observation, goal, rows=rows)
+        selection = getattr(self.agent, "last_selection", None) or {}
+        if "fallback" in selection:
+            self._generated[selection["rows"]] += 1
+            self._fallbacks[selection["rows"]] += selection["fallback"].cpu().numpy().astype(np.int64)
+        self._subgoals = None
+        return actions
+
+    def overlay(self, row: int) -> dict | None:
+        """What env ``row``'s next video frame shows of the subgoal: ghosts, a decoded picture or nothing."""
+        if not self.draws_subgoals:
+            return None
+        if self._subgoals is None:
+            self._subgoals = self.agent.current_subgoals()  # every row's, unnormalised
+        if self._subgoals is None:
+            return None
+        if self.encoder is not None:
+            return {"panel": self.encoder.picture(self._subgoals[row], row)}
+        return {"ghost": self._subgoals[row]}
+
+    def episode_stats(self, row: int) -> dict:
+        if not self._generated[row]:
+            return {}
+        return {"subgoal_fallback_rate": float(self._fallbacks[row] / self._generated[row])}
 
 
 VARIANTS = {  # EC-SGIQL test-time ablations (../shared/spec/agents.md 5.2)

@@ -8,7 +8,8 @@ changes few entities at a time. The reference counts the agent too; the paper's 
 do we (``count_agent=True`` restores the reference's number).
 
 Sweep: an agent trained on one object count, evaluated unchanged on others, with the per-count
-episode limits and subgoal budgets of ../shared/spec/agents.md 5.4.
+episode limits and subgoal budgets of ../shared/spec/agents.md 5.4. Both run their episodes over a
+vector of env workers (``hecrl_agents.episodes``), with results independent of the worker count.
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ import re
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
-from hecrl_data.envs import make_env
+from hecrl_data.eval_envs import EpisodePlan
 
 # Cubes: objects -> (max episode steps, num_subgoals); R stays -30.
 CUBE_SWEEP = {1: (500, 16), 2: (800, 28), 3: (1000, 32), 4: (1200, 40), 5: (1500, 52), 6: (2000, 72)}
@@ -63,25 +65,38 @@ def factoredness(
     seed: int = 20_000,
     threshold: float = 0.04,
     count_agent: bool = False,
+    num_envs: int | None = None,
 ) -> dict:
-    """Mean number of modified non-agent entities per first subgoal over ``pairs`` random (s, g)."""
+    """Mean number of modified non-agent entities per first subgoal over ``pairs`` random (s, g).
+
+    Pair k is the reset of seed ``seed + k``; the resets run in ``num_envs`` env workers (default: the
+    CPU cores) and each wave of pairs gets its first subgoals from one batched ``act``."""
+    from hecrl_agents.episodes import EpisodeVector
+    from hecrl_agents.evaluate import resolve_num_envs
+
     if not hasattr(agent, "current_subgoals"):
         raise ValueError(f"{type(agent).__name__} produces no subgoals; factoredness needs EC-SGIQL or HIQL")
     if pairs < 1:
         raise ValueError(f"pairs must be >= 1, got {pairs}")
-    env = make_env(env_id, **env_kwargs)
+    workers = resolve_num_envs(num_envs, pairs)
     counts, fallbacks = [], 0
-    for k in tqdm(range(pairs), desc="factoredness", unit="pair", leave=False):
-        obs, _ = env.reset(seed=seed + k)
-        agent.reset_episode()
-        agent.act(obs["observation"][None], obs["goal"][None])
-        selection = getattr(agent, "last_selection", None) or {}
-        fallbacks += int(np.asarray(selection.get("fallback", [False])).sum())
-        subgoal = agent.current_subgoals()[0]
-        counts.append(modified_entities(subgoal, obs["observation"], threshold, count_agent=count_agent))
-    env.close()
+    with EpisodeVector(env_id, env_kwargs, EpisodePlan(seed=seed), workers) as vector:
+        for first in tqdm(range(0, pairs, workers), desc="factoredness", unit="wave", leave=False):
+            wave = range(first, min(first + workers, pairs))
+            obs, _ = vector.start(dict(enumerate(wave)))
+            rows = np.arange(len(wave))
+            agent.reset_episode(rows, np.array(wave))
+            observations = obs["observation"][rows]
+            agent.act(observations, obs["goal"][rows], rows=rows)
+            selection = getattr(agent, "last_selection", None) or {}
+            fallbacks += int(np.asarray(selection.get("fallback", torch.zeros(0)).cpu()).sum())
+            subgoals = agent.current_subgoals()
+            for row in rows:
+                counts.append(
+                    modified_entities(subgoals[row], observations[row], threshold, count_agent=count_agent)
+                )
     counts = np.array(counts)
-    histogram = np.bincount(counts, minlength=len(obs["observation"]))
+    histogram = np.bincount(counts, minlength=observations.shape[1])
     return {
         "modified_entities": float(counts.mean()),
         "modified_entities_std": float(counts.std()),

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from hecrl_agents.acting import RowActing
 from hecrl_agents.networks import Actor, GoalActor, TwinQ, ValueNet
 from hecrl_agents.normalizer import ObsNormalizer
 
@@ -72,7 +73,7 @@ def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: fl
     return float(norm)
 
 
-class GCIQL(nn.Module):
+class GCIQL(RowActing, nn.Module):
     """Goal-conditioned IQL with a DDPG+BC actor, on flat (flattened) observations."""
 
     hierarchical = False
@@ -225,20 +226,14 @@ class GCIQL(nn.Module):
     def _extra_update(self, b: dict) -> dict[str, float]:
         return {}
 
-    # ----- acting -----
-    def reset_episode(self, rows=None) -> None:
-        """Forget per-episode state (HIQL's subgoal schedule) of every env, or of the batch ``rows`` that
-        just reset; call it at every env reset."""
-        if rows is None or getattr(self, "_t", None) is None or np.max(rows, initial=-1) >= len(self._t):
-            self._t = None  # per env of the batch: steps since reset; sized on the next act()
-            self._subgoal = None
-        else:
-            self._t[np.asarray(rows)] = 0
-
+    # ----- acting (reset_episode and the per-row state: hecrl_agents.acting) -----
     @torch.no_grad()
-    def act(self, observation, goal) -> np.ndarray:
-        """Deterministic actions for a batch of (observation, goal) pairs, each (B, *obs_shape)."""
+    def act(self, observation, goal, rows=None) -> np.ndarray:
+        """Deterministic actions for a batch of (observation, goal) pairs, each (B, *obs_shape); ``rows``:
+        the env rows they come from (default: all, in order; see ``reset_episode``)."""
         s, g = self.prepare(observation), self.prepare(goal)
+        rows = self._acting_rows(len(s), rows)
+        self._t[rows] += 1
         with self.autocast():
             return self.actor(s, g).float().cpu().numpy()
 
@@ -315,23 +310,26 @@ class HIQL(GCIQL):
         }
 
     @torch.no_grad()
-    def act(self, observation, goal) -> np.ndarray:
-        """Actions toward the current subgoal: a new one every ``subgoal_steps`` steps, then the goal."""
+    def act(self, observation, goal, rows=None) -> np.ndarray:
+        """Actions toward the current subgoal: a new one every ``subgoal_steps`` steps, then the goal.
+        The schedule is kept per env row (``rows``: which rows the batch holds, default all)."""
         cfg = self.config
         s, g = self.prepare(observation), self.prepare(goal)
-        if self._t is None or len(self._t) != len(s):  # a new batch of envs: every one starts afresh
-            self._t = np.zeros(len(s), dtype=np.int64)
-            self._subgoal = g.clone()
+        rows = self._acting_rows(len(s), rows)
+        index = torch.as_tensor(rows, device=s.device)
+        t = self._t[rows]
+        subgoal = self._subgoal_rows(g)[index]
+        finished = t >= cfg.subgoal_steps * cfg.num_subgoals
+        refresh = (t % cfg.subgoal_steps == 0) & ~finished
         with self.autocast():
-            finished = self._t >= cfg.subgoal_steps * cfg.num_subgoals
-            refresh = torch.as_tensor((self._t % cfg.subgoal_steps == 0) & ~finished, device=s.device)
+            if refresh.any():  # one batched call for the rows whose subgoal is due
+                due = torch.as_tensor(np.flatnonzero(refresh), device=s.device)
+                subgoal[due] = self.goal_actor(s[due], g[due]).float()
             done = torch.as_tensor(finished, device=s.device)
-            if bool(refresh.any()):
-                proposal = self.goal_actor(s, g).float()
-                self._subgoal = torch.where(refresh[:, None], proposal, self._subgoal)
-            self._subgoal = torch.where(done[:, None], g, self._subgoal)  # after num_subgoals: the goal
-            self._t += 1
-            return self.actor(s, self._subgoal).float().cpu().numpy()
+            subgoal = torch.where(done[:, None], g, subgoal)  # after num_subgoals: the goal
+            self._subgoal[index] = subgoal
+            self._t[rows] += 1
+            return self.actor(s, subgoal).float().cpu().numpy()
 
     def current_subgoals(self) -> np.ndarray | None:
         """The subgoals the agent is heading for, in observation units (B, *obs_shape)."""

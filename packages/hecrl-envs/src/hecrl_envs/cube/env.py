@@ -100,6 +100,7 @@ class CubeEnv(UR5eEnv):
         image_size: int = 128,
         render_quality: str = "fast",
         render_mode: str | None = None,
+        render_size: int | None = None,
     ):
         if not isinstance(num_cubes, (int, np.integer)) or not 1 <= num_cubes <= layout.MAX_CUBES:
             raise ValueError(f"num_cubes={num_cubes!r} must be an integer in 1..{layout.MAX_CUBES}")
@@ -125,7 +126,7 @@ class CubeEnv(UR5eEnv):
         self.goal_observation = goal_observation
         self.show_goal_markers = show_goal_markers
         side = SIDE_STACK_CAMERA if goal_layout != "pick_place" else SIDE_CAMERA
-        super().__init__((FRONT_CAMERA, side), image_size, render_quality, render_mode)
+        super().__init__((FRONT_CAMERA, side), image_size, render_quality, render_mode, render_size)
 
         n = self.num_cubes
         m = self.model
@@ -230,8 +231,10 @@ class CubeEnv(UR5eEnv):
         return obs
 
     # ----- subgoal rendering -----
-    def render_subgoal(self, subgoal: np.ndarray, views: list[int] | None = None) -> np.ndarray:
-        """``render_views(views)`` with ``subgoal`` drawn in as translucent ghosts: (V, H, W, 3) uint8.
+    def render_subgoal(
+        self, subgoal: np.ndarray, views: list[int] | None = None, size: int | None = None
+    ) -> np.ndarray:
+        """``render_views(views, size)`` with ``subgoal`` drawn in as translucent ghosts: (V, H, W, 3) uint8.
 
         ``subgoal``: an entity array shaped like the state observation, (1 + n, 6 + K), in the same
         normalised units. Each cube is drawn as a translucent box of its colour at the position and yaw of
@@ -240,7 +243,7 @@ class CubeEnv(UR5eEnv):
         (identity slot 0) is drawn as a small translucent sphere at its gripper position. Only the picture
         changes: the ghosts are added to the rendered scene, never to the model or the physics state.
         """
-        return self._renderer.render(self.data, views, extra_geoms=self._subgoal_geoms(subgoal))
+        return self.renderer(size).render(self.data, views, extra_geoms=self._subgoal_geoms(subgoal))
 
     def _subgoal_geoms(self, subgoal: np.ndarray) -> list[SceneGeom]:
         n, f = self.num_cubes, self.feature_dim

@@ -100,6 +100,7 @@ class SceneEnv(UR5eEnv):
         image_size: int = 128,
         render_quality: str = "fast",
         render_mode: str | None = None,
+        render_size: int | None = None,
     ):
         if obs_type not in OBS_TYPES:
             raise ValueError(f"obs_type={obs_type!r} is not one of {OBS_TYPES}")
@@ -120,7 +121,9 @@ class SceneEnv(UR5eEnv):
         self.permute_cubes = permute_cubes
         self.terminate_at_goal = terminate_at_goal
         self.goal_observation = goal_observation
-        super().__init__(tuple(CAMERAS[v] for v in views), image_size, render_quality, render_mode)
+        super().__init__(
+            tuple(CAMERAS[v] for v in views), image_size, render_quality, render_mode, render_size
+        )
         self._find_scene_ids()
 
         n = self.num_cubes

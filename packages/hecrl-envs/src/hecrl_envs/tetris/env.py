@@ -154,6 +154,7 @@ class PushTetrisEnv(gym.Env):
         friction: float = 0.0,
         goal_observation: bool = True,
         render_mode: str | None = None,
+        render_size: int | None = None,
     ):
         if not isinstance(num_objects, (int, np.integer)) or not 1 <= num_objects <= len(NAMES):
             raise ValueError(f"num_objects={num_objects!r} must be an integer in 1..{len(NAMES)}")
@@ -179,6 +180,9 @@ class PushTetrisEnv(gym.Env):
             raise ValueError(f"friction={friction} must be >= 0")
         self.image_size, self.reference_cog, self.friction = image_size, reference_cog, float(friction)
         self.goal_observation, self.render_mode = goal_observation, render_mode
+        if render_size is not None and (not isinstance(render_size, int) or render_size < 16):
+            raise ValueError(f"render_size={render_size!r} must be an int >= 16 (or None: image_size)")
+        self.render_size = image_size if render_size is None else render_size  # render(): videos
         n = self.num_objects
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         if obs_type == "state":
@@ -342,7 +346,7 @@ class PushTetrisEnv(gym.Env):
         self._goal_masks = [rasterise(s, p) for s, p in zip(self.shapes, self.goal_poses, strict=True)]
         self._goal_distances = [distance_to(m) for m in self._goal_masks]
         self._goal_obs = self._observe()
-        goal_frame = self.render_image() if self.render_mode == "rgb_array" else None
+        goal_frame = self.render() if self.render_mode == "rgb_array" else None
         self._set_state(*self._sample(rng))
         info = self._info(moved=False)
         if goal_frame is not None:
@@ -379,7 +383,7 @@ class PushTetrisEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array' to gym.make")
             return None
-        return self.render_image()
+        return self.render_image(self.render_size)
 
     def scripted_policy(self, rng: np.random.Generator | int | None = None, **settings):
         """The reference's "constrained random" data-collection policy for this env."""

@@ -86,6 +86,7 @@ class UR5eEnv(gym.Env):
         image_size: int = 128,
         render_quality: str = "fast",
         render_mode: str | None = None,
+        render_size: int | None = None,
     ):
         if render_quality not in RENDER_QUALITIES:
             raise ValueError(f"render_quality={render_quality!r} is not one of {RENDER_QUALITIES}")
@@ -93,8 +94,11 @@ class UR5eEnv(gym.Env):
             raise ValueError(f"render_mode={render_mode!r} is not supported; use None or 'rgb_array'")
         if not isinstance(image_size, int) or image_size < 16:
             raise ValueError(f"image_size={image_size!r} must be an int >= 16")
+        if render_size is not None and (not isinstance(render_size, int) or render_size < 16):
+            raise ValueError(f"render_size={render_size!r} must be an int >= 16 (or None: image_size)")
         self.cameras = cameras
         self.image_size = image_size
+        self.render_size = image_size if render_size is None else render_size
         self.render_quality = render_quality
         self.render_mode = render_mode
 
@@ -105,9 +109,11 @@ class UR5eEnv(gym.Env):
             render_model = compiled_model(("render", cameras, key), lambda: self._build_spec(decimate=True))
         else:
             render_model = self.model
+        self._render_model = render_model
         self._renderer = MultiViewRenderer(
             self.model, render_model, [c.name for c in cameras], image_size, image_size, render_quality
         )
+        self._sized_renderers = {image_size: self._renderer}  # render size -> renderer, made on first use
         self._ik = DampedLeastSquaresIK(_ik_model(), "attachment_site")
         self._find_ids()
 
@@ -209,7 +215,7 @@ class UR5eEnv(gym.Env):
         for _ in range(2):
             self._control_step(self.np_random.uniform(-1.0, 1.0, 5))
         self._goal_obs = self._observe_modality()
-        return self.render_views([0])[0] if self.render_mode == "rgb_array" else None
+        return self.render() if self.render_mode == "rgb_array" else None
 
     def _restart(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Back to the saved reset state with the clock at 0 and a new random arm pose (the episode start)."""
@@ -271,19 +277,30 @@ class UR5eEnv(gym.Env):
         return False  # the TimeLimit wrapper truncates
 
     # ----- rendering -----
-    def render_views(self, views: list[int] | None = None) -> np.ndarray:
-        """Camera images (views, H, W, 3) uint8 of the current state."""
-        return self._renderer.render(self.data, views)
+    def renderer(self, size: int | None = None) -> MultiViewRenderer:
+        """The renderer of ``size`` x ``size`` images (default ``image_size``, the observations')."""
+        size = self.image_size if size is None else size
+        if size not in self._sized_renderers:
+            names = [c.name for c in self.cameras]
+            self._sized_renderers[size] = MultiViewRenderer(
+                self.model, self._render_model, names, size, size, self.render_quality
+            )
+        return self._sized_renderers[size]
+
+    def render_views(self, views: list[int] | None = None, size: int | None = None) -> np.ndarray:
+        """Camera images (views, H, W, 3) uint8 of the current state, ``size`` px (default image_size)."""
+        return self.renderer(size).render(self.data, views)
 
     def render(self):
-        """The front view (H, W, 3) uint8, for videos."""
+        """The front view (render_size, render_size, 3) uint8, for videos (the goal frame too)."""
         if self.render_mode is None:
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array' to gym.make")
             return None
-        return self.render_views([0])[0]
+        return self.render_views([0], size=self.render_size)[0]
 
     def close(self):
-        self._renderer.close()
+        for renderer in self._sized_renderers.values():
+            renderer.close()
 
 
 @functools.cache
