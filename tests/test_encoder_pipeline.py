@@ -325,3 +325,47 @@ def test_pipeline_end_to_end(encoder, agent, tmp_path):
     assert summary["eval_from_pixels"]["steps"] == 4
     assert (tmp_path / "pipe" / "agent" / "eval" / "step_2" / "episode_000.mp4").is_file()
     assert json.loads((tmp_path / "pipe" / "summary.json").read_text())["latent"] == summary["latent"]
+
+
+def test_pixel_evaluation_encodes_every_live_env_in_one_call(latents, tmp_path, monkeypatch):
+    from hecrl_agents.config import EvalConfig
+    from hecrl_agents.diffusion import DiffuserConfig
+    from hecrl_agents.ec_agents import ECSGIQL, SGIQLConfig
+    from hecrl_agents.eit import EITConfig
+    from hecrl_agents.evaluate import evaluate
+    from hecrl_agents.iql import HIQL, IQLConfig
+
+    kind, _, dataset = latents
+    shape = tuple(dataset.keys()["observations/observation"]["shape"])
+    normalizer = ObsNormalizer(np.zeros(shape[-1]), np.ones(shape[-1]))
+    if kind == "dlp":  # agents with subgoals, so that the videos show the decoded one
+        small = {"embed_dim": 16, "heads": 2, "hidden_dim": 16}
+        sgiql = SGIQLConfig(diffuser=DiffuserConfig(layers=1, **small), num_samples=4, subgoal_interval=2)
+        agent = ECSGIQL(shape, 5, normalizer, eit=EITConfig(views=2, **small), sgiql=sgiql)
+    else:
+        agent = HIQL(shape, 5, normalizer, IQLConfig(hidden_dim=16, num_layers=1, subgoal_steps=2))
+    calls = []
+    original = FrozenEncoder.encode_observation
+    monkeypatch.setattr(
+        FrozenEncoder, "encode_observation", lambda self, v: calls.append(len(v)) or original(self, v)
+    )
+    runs = {}
+    for num_envs in (1, 2):
+        calls.clear()
+        config = EvalConfig(episodes=3, max_steps=3, videos=1, num_envs=num_envs)
+        evaluate(
+            agent,
+            dataset.env_id,
+            dataset.env_kwargs,
+            config,
+            tmp_path / str(num_envs),
+            dataset.metadata["encoder"],
+        )
+        runs[num_envs] = json.loads((tmp_path / str(num_envs) / "metrics.json").read_text())["episodes"]
+    # 2 envs: steps 0-2 of episodes 0 and 1, then of episode 2; goals join the first call of each episode
+    assert calls == [2 + 2, 2, 2, 1 + 1, 1, 1]
+    assert runs[1] == runs[2]
+    import imageio.v3 as iio
+
+    frames = iio.imread(tmp_path / "2" / "episode_000.mp4")
+    assert frames.shape == (4, 384, 3 * 384 + 2 * 4, 3)  # camera | decoded subgoal | goal
