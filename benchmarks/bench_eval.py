@@ -135,7 +135,7 @@ def main() -> None:
     steps = {name: max(1, round(scale * full)) for name, full in {"a": 400, "b": 200, "c": 60}.items()}
     rounds = 1 if args.quick else args.rounds
     configs = [(1, 1), (1, cores), (cores, 1), (cores, cores), (2 * cores, 1), (2 * cores, cores)]
-    started = time.perf_counter()
+    started, load_before = time.perf_counter(), os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as folder:
         rates = {}
         all_cases = cases(Path(folder), steps)
@@ -193,7 +193,8 @@ def main() -> None:
     if not args.quick:
         extra = (
             f"{episodes} episodes per evaluation; best of {rounds} rounds taken in turns; run time "
-            f"{time.perf_counter() - started:.0f} s",
+            f"{time.perf_counter() - started:.0f} s; 1-minute load average {load_before:.1f} at the start, "
+            f"{os.getloadavg()[0]:.1f} at the end (above the core count: other jobs shared the machine)",
             "untrained agents of the paper's sizes (GCIQL 4 x 512 MLPs; EIT d = 64, diffuser 8 layers); "
             "(c) an untrained DLP (paper architecture, K = 20 per view, fp32): the cost of a step, not a "
             "result",

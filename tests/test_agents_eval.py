@@ -185,16 +185,14 @@ def _checkpoint(path: Path) -> Path:
 
 @pytest.mark.parametrize("kill", [signal.SIGINT, signal.SIGKILL], ids=["ctrl-c", "kill"])
 def test_interrupted_hecrl_eval_leaves_no_worker(kill, tmp_path):
-    command = [
-        sys.executable,
-        "-m",
-        "hecrl_agents.evaluate",
-        "--checkpoint",
-        str(_checkpoint(tmp_path / "a.pt")),
-    ]
+    """Ctrl-C reaches the terminal's whole process group; a kill only hecrl-eval itself."""
+    checkpoint = _checkpoint(tmp_path / "a.pt")
+    command = [sys.executable, "-m", "hecrl_agents.evaluate", "--checkpoint", str(checkpoint)]
     command += ["--out", str(tmp_path / "eval"), "episodes=4", "max_steps=1000000", "num_envs=2", "videos=0"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    process = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True
+    )
     try:
         deadline = time.monotonic() + 240
         while len(workers := child_pids(process.pid)) < 2:
@@ -202,11 +200,14 @@ def test_interrupted_hecrl_eval_leaves_no_worker(kill, tmp_path):
             assert time.monotonic() < deadline, "hecrl-eval did not start its workers"
             time.sleep(0.2)
         time.sleep(2.0)  # into the stepping loop
-        process.send_signal(kill)
+        if kill == signal.SIGINT:
+            os.killpg(process.pid, signal.SIGINT)
+        else:
+            process.send_signal(kill)
         process.wait(timeout=60)
     finally:
         if process.poll() is None:
-            process.kill()
+            os.killpg(process.pid, signal.SIGKILL)
     deadline = time.monotonic() + 20
     while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.2)

@@ -9,9 +9,10 @@ workers run the episodes or in which order. ``EvaluationEpisodes`` wraps one wor
   observation without stepping its env). With ``redraw_solved``, a task whose goal already holds at reset
   is redrawn with seeds derived from (seed + k, attempt); the reset info says whether the first draw was
   solved (``solved_at_reset``) and how often it was redrawn.
-- The info of an episode's last step holds ``episode_result``: the paper's final-step metrics (success,
-  success fraction, coverage or subtask progress where the env reports them), the return, the
-  interaction rate and the step count.
+- ``step`` returns an empty info until the episode's last step, whose info holds only
+  ``episode_result``: the paper's final-step metrics (success, success fraction, coverage or subtask
+  progress where the env reports them), the return, the interaction rate and the step count (the
+  per-step infos stay in the worker: less to pickle every step).
 - Episodes ``k < videos`` are recorded as ``episode_<k>.mp4`` by the worker itself: the front view (with
   the subgoal the main process sets in ``overlay`` as ghosts, or a picture of it beside the view) and the
   goal frame. Only workers made with ``render_mode="rgb_array"`` can record.
@@ -139,14 +140,15 @@ class EvaluationEpisodes(gym.Wrapper):
         moved += bool(info.get("was_agent_object_interaction", False))
         self._totals = (total + float(reward), moved, steps + 1)
         self._last_obs = obs
-        if terminated or truncated:
-            info["episode_result"] = self._result(info)
-            if self._video is not None:  # the final state; a picture of the subgoal stays to keep the width
-                final = {"panel": self._panel} if self._panel is not None else None
-                self._guarded("video frame", lambda: self._record(final))
-                self._close_video()
-            self.episode = None
-        return obs, reward, terminated, truncated, info
+        if not (terminated or truncated):
+            return obs, reward, terminated, truncated, {}  # nothing to send back before the end
+        result = self._result(info)
+        if self._video is not None:  # the final state; a picture of the subgoal stays to keep the width
+            final = {"panel": self._panel} if self._panel is not None else None
+            self._guarded("video frame", lambda: self._record(final))
+            self._close_video()
+        self.episode = None
+        return obs, reward, terminated, truncated, {"episode_result": result}
 
     def _result(self, info: dict) -> dict:
         """The paper's final-step metrics of the finished episode (all floats)."""
