@@ -80,15 +80,31 @@ def alive(pid: int) -> bool:
     [(gciql(2), PPP1, 5, 0), (sgiql(3), PPP2, 4, 1), (gciql(6), SCENE, 7, 0)],
     ids=["gciql", "ec-sgiql", "scene-tasks"],
 )
-def test_results_do_not_depend_on_num_envs(agent, env_id, episodes, videos, tmp_path):
+def test_results_do_not_depend_on_num_envs(agent, env_id, episodes, videos, tmp_path, monkeypatch):
+    chosen = {}  # num_envs -> episode -> the subgoals chosen for it, in order
+    if isinstance(agent, ECSGIQL):
+        propose = agent.propose_subgoals
+
+        def logged(s, g, rows=None):
+            subgoals, info = propose(s, g, rows)
+            for row, subgoal in zip(rows, subgoals, strict=True):
+                chosen[num_envs].setdefault(int(agent._episode[row]), []).append(subgoal.numpy())
+            return subgoals, info
+
+        monkeypatch.setattr(agent, "propose_subgoals", logged)
     runs = {}
     for num_envs in (1, 3):
+        chosen[num_envs] = {}
         config = EvalConfig(episodes=episodes, max_steps=10, videos=videos, num_envs=num_envs)
         metrics = evaluate(agent, env_id, STATE, config, tmp_path / str(num_envs))
         assert metrics["num_envs"] == num_envs and metrics["episodes"] == episodes
         assert metrics["episodes_per_second"] > 0 and metrics["eval_seconds"] > 0
         runs[num_envs] = episodes_of(tmp_path / str(num_envs))
     assert runs[1] == runs[3]  # every number of every episode, in episode order
+    if chosen[1]:  # and the same subgoals, though episode k ran in another row of another batch size
+        assert sorted(chosen[1]) == sorted(chosen[3]) == list(range(episodes))
+        for k, subgoals in chosen[1].items():
+            np.testing.assert_allclose(np.stack(subgoals), np.stack(chosen[3][k]), atol=1e-5)
     assert [r["episode"] for r in runs[1]] == list(range(episodes))
     assert [r["seed"] for r in runs[1]] == [10_000 + k for k in range(episodes)]
     assert all(r["steps"] == 10 for r in runs[1])  # every episode to its limit, none lost or doubled
