@@ -30,14 +30,6 @@ PPP1, PPP2, SCENE = (f"hecrl_envs:HECRL/{name}" for name in ("PPP-Cube-1-v0", "P
 STATE = {"obs_type": "state"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def identity(features: int) -> ObsNormalizer:
     return ObsNormalizer(np.zeros(features), np.ones(features) - 1e-6)
 
