@@ -5,6 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from gymnasium_robotics.core import GoalEnv
 
 import hecrl_envs
 from hecrl_envs.cube.env import CubeEnv
@@ -15,7 +16,8 @@ from hecrl_envs.cube.layout import PALETTE
 @pytest.mark.parametrize("env_id", hecrl_envs.ENV_IDS)
 def test_check_env(env_id, obs_type):
     env = gym.make(env_id, obs_type=obs_type)
-    check_env(env.unwrapped, skip_render_check=True)
+    assert isinstance(env.unwrapped, GoalEnv)
+    check_env(env.unwrapped, skip_render_check=True)  # GoalEnv's reset checks the goal spaces in it
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs)
 

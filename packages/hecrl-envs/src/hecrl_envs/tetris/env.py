@@ -28,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 import pymunk
 from gymnasium import spaces
+from gymnasium_robotics.core import GoalEnv
 
 from hecrl_envs.tetris.shapes import NAMES, SHAPES, Shape
 
@@ -138,8 +139,11 @@ def chamfer(now: list[np.ndarray], goal_distances: list[np.ndarray], goal: list[
     return float(np.mean(total) / CHAMFER_NORMALISER)
 
 
-class PushTetrisEnv(gym.Env):
-    """Push 1-7 distinct Tetris blocks to their goal poses; see the module docstring."""
+class PushTetrisEnv(GoalEnv):
+    """Push 1-7 distinct Tetris blocks to their goal poses; see the module docstring.
+
+    A ``GoalEnv``: ``reset`` calls ``super().reset``, where GoalEnv checks the Dict observation space.
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -302,9 +306,11 @@ class PushTetrisEnv(gym.Env):
         return cov.mean(axis=-1) - 1.0
 
     def compute_terminated(self, achieved_goal, desired_goal, info=None):
+        """Vectorised: all False, as in step (episodes run to their time limit)."""
         return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
 
     def compute_truncated(self, achieved_goal, desired_goal, info=None):
+        """Vectorised: all False, as in step (the TimeLimit wrapper truncates)."""
         return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
 
     def _info(self, moved: bool) -> dict:

@@ -18,6 +18,7 @@ from collections.abc import Callable, Hashable
 import gymnasium as gym
 import mujoco
 import numpy as np
+from gymnasium_robotics.core import GoalEnv
 
 from hecrl_envs.ur5e.assets import CameraSpec, build_arena, build_ik_model
 from hecrl_envs.ur5e.ik import DampedLeastSquaresIK
@@ -73,8 +74,12 @@ def compiled_model(key: Hashable, build: Callable[[], mujoco.MjSpec]) -> mujoco.
     return copy.deepcopy(_COMPILED[key])
 
 
-class UR5eEnv(gym.Env):
-    """Base class; subclasses implement ``_add_objects``, ``_model_key`` and the episode logic."""
+class UR5eEnv(GoalEnv):
+    """Base class; subclasses implement ``_add_objects``, ``_model_key`` and the episode logic.
+
+    A ``GoalEnv``: the subclasses' ``reset`` calls ``super().reset``, where GoalEnv checks that the
+    observation space is a Dict with ``observation``, ``achieved_goal`` and ``desired_goal``.
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_TIMESTEP))}
 
@@ -268,7 +273,8 @@ class UR5eEnv(gym.Env):
         return np.logical_and(self.terminate_at_goal, done)
 
     def compute_truncated(self, achieved_goal, desired_goal, info=None):
-        return False  # the TimeLimit wrapper truncates
+        """Vectorised: all False, as in step (the TimeLimit wrapper truncates)."""
+        return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
 
     # ----- rendering -----
     def render_views(self, views: list[int] | None = None) -> np.ndarray:
