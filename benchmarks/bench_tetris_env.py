@@ -1,25 +1,35 @@
-"""env.step per second of Push-Tetris-3 (state and pixels) beside LeRobot's Push-T (the gym-pusht package).
+"""env.step per second of Push-Tetris-3 (state and pixels) beside LeRobot's Push-T (the gym-pusht package),
+and the constrained-random collector's interaction rate under our pymunk and under the reference's.
 
 gym-pusht needs pymunk < 7, so it cannot share our environment: the script runs it in an ephemeral
 uv environment (``uv run --no-project --with gym-pusht``) and reads its numbers back, in the same run.
-Both take random actions; both produce 128 x 128 images in pixel mode.
+Both take random actions; both produce 128 x 128 images in pixel mode. The interaction rate is measured
+twice in the same run: with our pymunk 7 and, in another ephemeral environment, with our env on the
+reference's pymunk 6.8.0 (only the engine differs).
 
     uv run python benchmarks/bench_tetris_env.py          # appends to docs/benchmarks.md
     uv run python benchmarks/bench_tetris_env.py --quick  # fewer steps, prints only
+    uv run python benchmarks/bench_tetris_env.py --quick --episodes 50  # the rate as in the full run
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 PEER_VERSION = "0.1.8"
+REFERENCE_PYMUNK = "6.8.0"  # the reference's pin
+# What the Push-Tetris env imports, for the ephemeral pymunk-6 environment (our package pins pymunk 7).
+TETRIS_RUNTIME = ("numpy", "gymnasium==1.4.0", "gymnasium-robotics==1.4.2", "opencv-python-headless")
+ENVS_SRC = Path(__file__).resolve().parents[1] / "packages" / "hecrl-envs" / "src"
 
 
 def rate(env, steps: int, sample) -> float:
@@ -47,23 +57,44 @@ def ours(steps: int) -> dict:
     return out
 
 
-def interaction_rate(episodes: int) -> float:
-    """Fraction of steps in which the collector moved some block (>= 3 px), 3 objects, 400-step episodes."""
+def interaction_rates(episodes: int) -> dict:
+    """Fraction of collector steps (3 objects, 400-step episodes) in which some block moved: by at least
+    3 px L1 (the env's ``was_agent_object_interaction``, the reference's definition) and by more than
+    0.1 px (any push at all)."""
     import gymnasium as gym
+    import pymunk
 
     import hecrl_envs  # noqa: F401
 
     env = gym.make("HECRL/Push-Tetris-3-v0")
-    moved = total = 0
+    moved, pushed = [], []  # per step
     for k in range(episodes):
         obs, _ = env.reset(seed=k)
         policy = env.unwrapped.scripted_policy(k)
-        policy.reset()
         for _ in range(policy.episode_length):
+            before = env.unwrapped.block_poses[:, :2]
             obs, _, _, _, info = env.step(policy(obs))
-            moved += info["was_agent_object_interaction"]
-            total += 1
-    return moved / total
+            moved.append(info["was_agent_object_interaction"])
+            pushed.append(np.abs(env.unwrapped.block_poses[:, :2] - before).sum(axis=1).max() > 0.1)
+    per_episode = np.reshape(moved, (episodes, -1)).mean(axis=1)
+    return {
+        "pymunk": pymunk.version,
+        ">= 3 px": float(np.mean(moved)),
+        "> 0.1 px": float(np.mean(pushed)),
+        "episodes": [float(per_episode.min()), float(per_episode.max()), float(per_episode.std())],
+    }
+
+
+def ephemeral(uv: str, packages: tuple[str, ...], args: list[str], pythonpath: Path | None = None):
+    """Run this script with ``args`` in an ephemeral uv environment of ``packages``; its last stdout line
+    as JSON, or None (with the error printed) if it failed."""
+    command = [uv, "run", "--no-project"] + [f"--with={p}" for p in packages] + ["python", __file__, *args]
+    env = dict(os.environ, PYTHONPATH=str(pythonpath)) if pythonpath else None
+    done = subprocess.run(command, capture_output=True, text=True, env=env)
+    if done.returncode:
+        print(done.stderr[-2000:], file=sys.stderr)
+        return None
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def peer(steps: int) -> dict:
@@ -84,42 +115,51 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--quick", action="store_true", help="300 steps, print only")
+    parser.add_argument("--episodes", type=int, help="collector episodes for the rate (default 50; quick: 3)")
+    parser.add_argument("--quick", action="store_true", help="300 steps, 3 episodes, print only")
     parser.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)  # inside the peer's env
+    parser.add_argument("--rates", action="store_true", help=argparse.SUPPRESS)  # inside the pymunk-6 env
     args = parser.parse_args()
     steps = 300 if args.quick else args.steps
+    episodes = args.episodes or (3 if args.quick else 50)
     if args.peer:
         print(json.dumps(peer(steps)))
         return
+    if args.rates:
+        print(json.dumps(interaction_rates(episodes)))
+        return
     results = {"Push-Tetris-3 (ours)": ours(steps)}
+    rates = [interaction_rates(episodes)]
     uv = shutil.which("uv")
     if uv is None:
-        print("uv not found: the gym-pusht peer is skipped", file=sys.stderr)
+        print("uv not found: the gym-pusht peer and the pymunk-6 rate are skipped", file=sys.stderr)
     else:
-        command = [
-            uv,
-            "run",
-            "--no-project",
-            "--with",
-            f"gym-pusht=={PEER_VERSION}",
-            "python",
-            __file__,
-            "--peer",
-        ]
-        done = subprocess.run(command + ["--steps", str(steps)], capture_output=True, text=True)
-        if done.returncode:
-            print(done.stderr[-2000:], file=sys.stderr)
-        else:
-            results[f"Push-T (gym-pusht {PEER_VERSION})"] = json.loads(done.stdout.strip().splitlines()[-1])
+        peer_result = ephemeral(uv, (f"gym-pusht=={PEER_VERSION}",), ["--peer", "--steps", str(steps)])
+        if peer_result is not None:
+            results[f"Push-T (gym-pusht {PEER_VERSION})"] = peer_result
+        packages = (f"pymunk=={REFERENCE_PYMUNK}", *TETRIS_RUNTIME)
+        reference_engine = ephemeral(uv, packages, ["--rates", "--episodes", str(episodes)], ENVS_SRC)
+        if reference_engine is not None:
+            rates.append(reference_engine)
     rows = ["| env | state steps/s | pixel steps/s |", "|---|---|---|"]
     rows += [f"| {name} | {r['state']:.0f} | {r['pixels']:.0f} |" for name, r in results.items()]
     ours_px = results["Push-Tetris-3 (ours)"]["pixels"]
     peers = [r["pixels"] for name, r in results.items() if "ours" not in name]
     verdict = f"ours / peer, pixels: {ours_px / peers[0]:.2f} (target > 1)" if peers else "peer not measured"
-    episodes = 3 if args.quick else 20
-    interaction = interaction_rate(episodes)
-    rows.append("")
-    rows.append(f"Collector interaction rate (3 objects, {episodes} episodes x 400 steps): {interaction:.3f}")
+    rows += [
+        "",
+        f"Collector interaction rate (3 objects, {episodes} episodes x 400 steps; seeds 0..{episodes - 1}):",
+        "",
+        "| physics engine | some block moved >= 3 px (the env's flag) | per episode: min - max (std) "
+        "| some block moved > 0.1 px |",
+        "|---|---|---|---|",
+    ]
+    for r in rates:
+        low, high, std = r["episodes"]
+        rows.append(
+            f"| pymunk {r['pymunk']} | {r['>= 3 px']:.3f} | {low:.3f} - {high:.3f} ({std:.3f}) "
+            f"| {r['> 0.1 px']:.3f} |"
+        )
     table = "\n".join(rows)
     print(table)
     print(verdict)

@@ -6,6 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import hecrl_envs  # noqa: F401
+from hecrl_envs.tetris.collector import ConstrainedRandomPolicy
 from hecrl_envs.tetris.env import PushTetrisEnv, coverage, rasterise
 from hecrl_envs.tetris.shapes import NAMES, SHAPES, world_polygons
 
@@ -164,6 +165,36 @@ def test_collector_pushes_blocks_and_is_reproducible():
     rate, poses = run(0)
     assert 0.05 < rate < 0.8
     np.testing.assert_array_equal(poses, run(0)[1])
+
+
+def test_collector_rule_is_the_references():
+    # Far from the target block every proposal lands outside the +-100 px box and is clipped to its
+    # nearest corner: the pusher heads straight for the block at full speed.
+    policy = ConstrainedRandomPolicy(_single("O", (400, 400), (100, 100)), 0)
+    for _ in range(5):
+        np.testing.assert_array_equal(policy(), [1.0, 1.0])
+    # Inside the box the proposal stands: the action is the uniform draw itself (a random walk).
+    env = _single("O", (250, 250), (256, 256))
+    policy, twin = ConstrainedRandomPolicy(env, 7), np.random.default_rng(7)
+    twin.integers(1)  # the target draw at reset
+    for _ in range(5):
+        draw = twin.uniform(-1.0, 1.0, 2)
+        if np.all(np.abs(env.agent_position + 100 * draw - env.block_poses[0, :2]) <= 100):
+            np.testing.assert_allclose(policy(), draw, atol=1e-6)
+        else:
+            policy()
+    # The target block is redrawn every 100 steps: after steps 100, 200 and 300, never in between.
+    env = PushTetrisEnv(3)
+    env.reset(seed=0)
+    changes = set()
+    for seed in range(6):
+        policy = ConstrainedRandomPolicy(env, seed)
+        targets = []
+        for _ in range(400):
+            policy()
+            targets.append(policy.target)
+        changes |= {t for t in range(1, 400) if targets[t] != targets[t - 1]}
+    assert changes == {100, 200, 300}
 
 
 def test_bad_input_is_refused_clearly():

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hecrl_envs.tetris.env import ACTION_SCALE
+from hecrl_envs.tetris.world import ACTION_SCALE
 
 
 @dataclass

@@ -30,15 +30,20 @@ import pymunk
 from gymnasium import spaces
 from gymnasium_robotics.core import GoalEnv
 
+from hecrl_envs.tetris.collector import ConstrainedRandomPolicy
 from hecrl_envs.tetris.shapes import NAMES, SHAPES, Shape
+from hecrl_envs.tetris.world import (
+    ACTION_SCALE,
+    AGENT_RADIUS,
+    DT,
+    KP,
+    KV,
+    SUBSTEPS,
+    WALL_CORNERS,
+    WALL_RADIUS,
+    WORLD,
+)
 
-WORLD = 512.0
-AGENT_RADIUS = 15.0
-ACTION_SCALE = 100.0
-KP, KV = 100.0, 20.0
-SUBSTEPS, DT = 10, 0.01
-WALL_CORNERS = ((5, 5), (506, 5), (506, 506), (5, 506))
-WALL_RADIUS = 2.0
 SUCCESS_COVERAGE = 0.85
 METRIC_SIZE = 128  # coverage and Chamfer grid (the reference's 128 px images)
 CHAMFER_NORMALISER = 41.0  # the reference's: the mean Chamfer of random 3-object start/goal pairs
@@ -389,6 +394,4 @@ class PushTetrisEnv(GoalEnv):
 
     def scripted_policy(self, rng: np.random.Generator | int | None = None, **settings):
         """The reference's "constrained random" data-collection policy for this env."""
-        from hecrl_envs.tetris.collector import ConstrainedRandomPolicy
-
         return ConstrainedRandomPolicy(self, rng, **settings)
