@@ -19,14 +19,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-if TYPE_CHECKING:
-    from hecrl_agents.encoders.dlp import DLPConfig
+from hecrl_agents.encoders.dlp_config import DLPConfig
 
 STN_EPS = 1e-9
 """Added to the box scale before dividing (the reference's inverse-affine guard)."""

@@ -32,13 +32,23 @@ def _vgg16_features() -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def check_weights_file(path: str | Path) -> Path:
+    """``path`` as a Path if it is a file; else a FileNotFoundError that says nothing is downloaded."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"perceptual_weights={str(path)!r} does not exist; pass the path of a VGG16 state dict you "
+            "provide (torchvision's vgg16 keys), or leave perceptual_weights unset for the L1 + VQ loss "
+            "(nothing is ever downloaded)"
+        )
+    return path
+
+
 class PerceptualLoss(nn.Module):
     """Frozen VGG16 feature distance; ``weights``: a state dict file (``features.N.weight`` keys)."""
 
     def __init__(self, weights: str | Path):
         super().__init__()
-        from hecrl_agents.encoders.vqvae import check_weights_file
-
         path = check_weights_file(weights)
         state = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(state, dict) and "state_dict" in state:

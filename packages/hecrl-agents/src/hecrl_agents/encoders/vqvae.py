@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from hecrl_agents.encoders.perceptual import PerceptualLoss
 
 
 @dataclass
@@ -255,8 +256,6 @@ class VQVAE(nn.Module):
         self.decoder = Decoder(cfg)
         self._perceptual = None  # never part of the state dict (load_encoder drops it for frozen use)
         if cfg.perceptual_weights is not None:
-            from hecrl_agents.encoders.perceptual import PerceptualLoss
-
             self._perceptual = [PerceptualLoss(cfg.perceptual_weights)]  # a list hides it from .modules()
 
     @property
@@ -325,14 +324,3 @@ class VQVAE(nn.Module):
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
-
-
-def check_weights_file(path: str | Path) -> Path:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"perceptual_weights={str(path)!r} does not exist; pass the path of a VGG16 state dict you "
-            "provide (torchvision's vgg16 keys), or leave perceptual_weights unset for the L1 + VQ loss "
-            "(nothing is ever downloaded)"
-        )
-    return path
