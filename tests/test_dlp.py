@@ -100,17 +100,28 @@ def test_chunking_does_not_change_results():
     images = torch.rand(5, 3, 32, 32, generator=torch.Generator().manual_seed(7))
     one, many = small_model(chunk_size=1), small_model(chunk_size=8)
     torch.testing.assert_close(one.encode(images), many.encode(images), atol=1e-5, rtol=1e-5)
-    # loss_backward = the batch mean of per-chunk losses, each backpropagated
-    one.zero_grad()
-    logs = one.loss_backward(images, generator=torch.Generator().manual_seed(3))
-    chunked = [p.grad.clone() for p in one.parameters()]
-    one.zero_grad()
-    gen = torch.Generator().manual_seed(3)
-    per_image = [one.loss(images[i : i + 1], generator=gen) for i in range(5)]
-    (sum(loss for loss, _ in per_image) / 5).backward()
-    for a, b in zip(chunked, [p.grad for p in one.parameters()], strict=True):
+
+
+def test_batch_loss_is_the_mean_of_per_image_losses():
+    # What hecrl-train encoder's micro-batches rely on: every term is a batch mean of per-image values
+    # (GroupNorm is per image), so gradients accumulated over parts equal the whole batch's. Checked on
+    # the deterministic pass (the stochastic one draws its noise in another layout per part).
+    images = torch.rand(4, 3, 32, 32, generator=torch.Generator().manual_seed(7))
+    model = small_model()
+
+    def objective(x):
+        return model._objective(x, model(x, deterministic=True), warmup=False)
+
+    model.zero_grad()
+    loss, logs = objective(images)
+    loss.backward()
+    whole = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    per_image = [objective(images[i : i + 1]) for i in range(4)]
+    (sum(part for part, _ in per_image) / 4).backward()
+    for a, b in zip(whole, [p.grad for p in model.parameters()], strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
-    assert logs["rec"] == pytest.approx(np.mean([log["rec"] for _, log in per_image]), rel=1e-6)
+    assert logs["rec"] == pytest.approx(np.mean([log["rec"] for _, log in per_image]), rel=1e-5)
 
 
 def test_sampling_uses_the_generator():

@@ -7,8 +7,8 @@ on the masked image; decoding: per-particle glimpse decoder, background decoder,
 compositing (dlp_render.py). Losses in dlp_losses.py, the config in dlp_config.py. Crops and compositing
 never copy the image per particle (dlp_render.py says how), and ``precision="bfloat16"`` runs the CNNs and
 MLPs under autocast.
-Training: ``loss`` (one pass, the caller backpropagates) or ``loss_backward`` (the same gradient computed
-``chunk_size`` images at a time, about 2x faster on a CPU); RL: ``encode`` -> (N, K, 14).
+Training: ``loss`` (one pass; the caller backpropagates, and hecrl-train encoder accumulates it over
+micro-batches); RL: ``encode`` -> (N, K, 14), ``chunk_size`` images at a time.
 
 Quirk decisions (spec §8; docs/dlp.md has the reasons):
 
@@ -450,21 +450,6 @@ class DLP(nn.Module):
             images, deterministic=False, warmup=warmup, noisy=noisy, generator=generator, render=True
         )
         return self._objective(images.float(), out, warmup)
-
-    def loss_backward(self, images, *, warmup=False, noisy=False, generator=None) -> dict[str, float]:
-        """``loss(images)[0].backward()`` computed ``config.chunk_size`` images at a time (every term is a
-        batch mean of per-image values, so the accumulated gradient is the same); returns the logged terms
-        averaged over the batch. The noise draws differ from one full-batch call (same distribution)."""
-        self.check_images(images)
-        n = images.shape[0]
-        logs: dict[str, float] = {}
-        for chunk in images.split(self.config.chunk_size):
-            loss, chunk_logs = self.loss(chunk, warmup=warmup, noisy=noisy, generator=generator)
-            weight = chunk.shape[0] / n
-            (loss * weight).backward()
-            for key, value in chunk_logs.items():
-                logs[key] = logs.get(key, 0.0) + weight * value
-        return logs
 
     def _objective(self, images: torch.Tensor, out: DLPOutput, warmup: bool):
         """Reconstruction + weighted KL terms of one pass (spec §3.1-§3.4): (loss, logged floats)."""

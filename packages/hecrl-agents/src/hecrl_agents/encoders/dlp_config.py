@@ -92,8 +92,8 @@ class DLPConfig:
     channels_last: bool = True
     """Run the CNNs in channels-last memory format (faster oneDNN convolutions; same results)."""
     chunk_size: int = 4
-    """Images per internal chunk in encode and loss_backward: activations of a few images stay in cache
-    (about 2x faster on a 2-core CPU than one batch of 32); the results do not depend on it."""
+    """Images per internal chunk in encode: activations of a few images stay in cache (about 2x faster on
+    a 2-core CPU than one batch of 32); the results do not depend on it."""
 
     def __post_init__(self) -> None:
         self.validate()
