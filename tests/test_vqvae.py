@@ -48,6 +48,25 @@ def test_decode_latent_shape_and_range():
         model.encode(torch.zeros(2, 32, 32, 3))
 
 
+def test_image_input_contract_is_dlps():
+    # float (N, 3, S, S) in [0, 1]; integer tensors are refused (as DLP does), other floats are cast.
+    from hecrl_agents.encoders.dlp import DLP, DLPConfig
+
+    vqvae = VQVAE(VQVAEConfig(**TINY)).eval()
+    dlp = DLP(DLPConfig(image_size=32, patch_size=8, glimpse_size=8, num_particles=4)).eval()
+    frames = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    for call in (vqvae.encode, vqvae.reconstruct, vqvae.loss, dlp.encode):
+        with pytest.raises(ValueError, match=r"dtype torch.uint8; the .* expects \(N, 3, 32, 32\) float"):
+            call(frames)
+        with pytest.raises(ValueError, match="divide by 255"):
+            call(frames.long())
+        with pytest.raises(TypeError, match="must be a torch.Tensor; got ndarray"):
+            call(frames.numpy())
+    x = frames.float() / 255
+    assert torch.equal(vqvae.encode(x.double()), vqvae.encode(x))
+    assert torch.equal(dlp.encode(x.double()), dlp.encode(x))
+
+
 def test_loss_decreases_on_a_tiny_batch():
     torch.manual_seed(0)
     model = VQVAE(VQVAEConfig(**TINY))

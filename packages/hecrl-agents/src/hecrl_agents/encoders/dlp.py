@@ -54,6 +54,7 @@ from hecrl_agents.encoders.dlp_render import (
     keypoint_cnn,
     mlp,
 )
+from hecrl_agents.encoders.image_batch import check_image_batch
 
 ENTITY_DIM = 14
 """Per-particle entity vector (spec §4.2): position (y, x), scale logits (y, x), depth, transparency,
@@ -225,29 +226,8 @@ class DLP(nn.Module):
     # ----------------------------------------------------------------------------------- input checks
 
     def check_images(self, images) -> None:
-        """Raise where bad images enter: type, rank, channel order, size, dtype."""
-        if not isinstance(images, torch.Tensor):
-            raise TypeError(f"DLP: images must be a torch.Tensor (N, 3, H, W); got {type(images).__name__}")
-        size = self.config.image_size
-        if images.dim() != 4:
-            raise ValueError(
-                f"DLP: images must be a 4-D batch (N, 3, {size}, {size}); got shape {tuple(images.shape)}"
-            )
-        if images.shape[1] != 3:
-            hint = " (channels-last? use images.permute(0, 3, 1, 2))" if images.shape[-1] == 3 else ""
-            raise ValueError(
-                f"DLP: expected (N, 3, {size}, {size}) channels-first images; got {tuple(images.shape)}{hint}"
-            )
-        if tuple(images.shape[2:]) != (size, size):
-            raise ValueError(
-                f"DLP: image size {tuple(images.shape[2:])} != config.image_size ({size}, {size}); resize "
-                f"the images or build the model with DLPConfig(image_size=...)"
-            )
-        if not images.is_floating_point():
-            raise ValueError(
-                f"DLP: images have dtype {images.dtype}; expected float in [0, 1] "
-                "(uint8 images: divide by 255)"
-            )
+        """Raise where bad images enter: type, rank, channel order, size, dtype (``check_image_batch``)."""
+        check_image_batch(images, self.config.image_size, "DLP")
 
     # ------------------------------------------------------------------------------------- numerics
 

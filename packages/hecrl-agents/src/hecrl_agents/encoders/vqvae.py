@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hecrl_agents.encoders.image_batch import check_image_batch
 from hecrl_agents.encoders.perceptual import PerceptualLoss
 
 
@@ -262,18 +263,15 @@ class VQVAE(nn.Module):
     def latent_dim(self) -> int:
         return math.prod(self.config.latent_shape)
 
-    def _check(self, images: torch.Tensor) -> None:
-        s = self.config.image_size
-        if images.ndim != 4 or tuple(images.shape[1:]) != (3, s, s):
-            raise ValueError(
-                f"images of shape {tuple(images.shape)}; "
-                f"the VQ-VAE expects (N, 3, {s}, {s}) floats in [0, 1] "
-                "(hecrl_agents.encoders.images_to_tensor converts uint8 (N, H, W, 3) frames)"
-            )
+    def _checked(self, images: torch.Tensor) -> torch.Tensor:
+        """``images`` as float32 after ``check_image_batch`` (the same contract as DLP's: float (N, 3, S, S)
+        in [0, 1]; integer tensors are refused, other float dtypes cast as DLP does)."""
+        check_image_batch(images, self.config.image_size, "VQ-VAE")
+        return images.float()
 
     def quantize(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(z_q (N, C, h, w) with straight-through gradient, VQ loss)."""
-        self._check(images)
+        images = self._checked(images)
         z = self.quant_conv(self.encoder(images * 2.0 - 1.0))
         zq, vq_loss, _ = self.quantizer(z)
         return zq, vq_loss
@@ -284,6 +282,7 @@ class VQVAE(nn.Module):
 
     def loss(self, images: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """L1 reconstruction (in [-1, 1] units) + VQ loss (+ the opt-in perceptual term)."""
+        images = self._checked(images)
         zq, vq_loss = self.quantize(images)
         recon = self.decode_grid(zq).float()
         target = images * 2.0 - 1.0
@@ -300,7 +299,7 @@ class VQVAE(nn.Module):
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """Quantised latents (N, embed_dim * h * w), channel-major, float32: exact codebook vectors."""
-        self._check(images)
+        images = self._checked(images)
         _, _, codes = self.quantizer(self.quant_conv(self.encoder(images * 2.0 - 1.0)))
         return self.quantizer.codebook.weight[codes].permute(0, 3, 1, 2).float().flatten(1)
 
