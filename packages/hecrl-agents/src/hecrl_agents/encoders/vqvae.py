@@ -271,7 +271,9 @@ class VQVAE(nn.Module):
 
     def quantize(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(z_q (N, C, h, w) with straight-through gradient, VQ loss)."""
-        images = self._checked(images)
+        return self._quantize(self._checked(images))
+
+    def _quantize(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         z = self.quant_conv(self.encoder(images * 2.0 - 1.0))
         zq, vq_loss, _ = self.quantizer(z)
         return zq, vq_loss
@@ -283,7 +285,7 @@ class VQVAE(nn.Module):
     def loss(self, images: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """L1 reconstruction (in [-1, 1] units) + VQ loss (+ the opt-in perceptual term)."""
         images = self._checked(images)
-        zq, vq_loss = self.quantize(images)
+        zq, vq_loss = self._quantize(images)
         recon = self.decode_grid(zq).float()
         target = images * 2.0 - 1.0
         l1 = (recon - target).abs().mean()
