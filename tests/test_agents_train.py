@@ -56,14 +56,14 @@ def test_config_errors_name_the_problem():
 
 def test_train_cli_errors():
     unknown = subprocess.run(
-        [sys.executable, "-m", "hecrl_agents.train", "dataset=x", "iql.alpah=1"],
+        [sys.executable, "-m", "hecrl_agents.cli.train", "--dataset", "x", "--iql.alpah", "1"],
         capture_output=True,
         text=True,
         timeout=300,
     )
-    assert unknown.returncode == 2 and "did you mean 'iql.alpha'" in unknown.stderr
+    assert unknown.returncode == 2 and "--iql.alpah" in unknown.stderr and "--iql.alpha" in unknown.stderr
     missing = subprocess.run(
-        [sys.executable, "-m", "hecrl_agents.train", "dataset=/nonexistent/data"],
+        [sys.executable, "-m", "hecrl_agents.cli.train", "--dataset", "/nonexistent/data"],
         capture_output=True,
         text=True,
         timeout=300,
@@ -71,7 +71,7 @@ def test_train_cli_errors():
     assert missing.returncode == 2 and "/nonexistent/data does not exist" in missing.stderr
     if not torch.cuda.is_available():
         cuda = subprocess.run(
-            [sys.executable, "-m", "hecrl_agents.train", "dataset=x", "--device", "cuda"],
+            [sys.executable, "-m", "hecrl_agents.cli.train", "--dataset", "x", "--device", "cuda"],
             capture_output=True,
             text=True,
             timeout=300,
@@ -166,12 +166,15 @@ def test_hecrl_eval_cli(dataset, tmp_path):
         [
             sys.executable,
             "-m",
-            "hecrl_agents.evaluate",
+            "hecrl_agents.cli.eval",
             "--checkpoint",
             str(tmp_path / "e/checkpoints/latest.pt"),
-            "episodes=2",
-            "max_steps=5",
-            "videos=0",
+            "--eval.episodes",
+            "2",
+            "--eval.max-steps",
+            "5",
+            "--eval.videos",
+            "0",
         ],
         capture_output=True,
         text=True,
@@ -183,16 +186,17 @@ def test_hecrl_eval_cli(dataset, tmp_path):
         [
             sys.executable,
             "-m",
-            "hecrl_agents.evaluate",
+            "hecrl_agents.cli.eval",
             "--checkpoint",
             str(tmp_path / "e/checkpoints/latest.pt"),
-            "episode=2",
+            "--eval.episode",
+            "2",
         ],
         capture_output=True,
         text=True,
         timeout=300,
     )
-    assert bad.returncode == 2 and "did you mean" in bad.stderr
+    assert bad.returncode == 2 and "--eval.episodes" in bad.stderr
 
 
 def test_stable_baselines3_evaluate_policy(dataset, tmp_path):
@@ -207,24 +211,28 @@ def test_stable_baselines3_evaluate_policy(dataset, tmp_path):
     assert sb3.__version__
 
 
+EVAL_TINY = ["--eval.episodes", "1", "--eval.max-steps", "3"]
+
+
 def test_hecrl_eval_subgoal_options(dataset, tmp_path, capsys):
-    from hecrl_agents.evaluate import main as eval_main
+    from hecrl_agents.cli.eval import main as eval_main
 
     train(dataset, tmp_path / "g", 2, "ec-sgiql", EC_TINY)
     checkpoint = str(tmp_path / "g/checkpoints/latest.pt")
-    eval_main(["--checkpoint", checkpoint, "--factoredness", "3", "sgiql.num_samples=2"])
+    eval_main(["--checkpoint", checkpoint, "--factoredness", "3", "--sgiql.num-samples", "2"])
     report = json.loads((tmp_path / "g/eval/latest/factoredness.json").read_text())
     assert report["factoredness"]["pairs"] == 3 and 0 <= report["factoredness"]["modified_entities"] <= 1
     assert report["sgiql"]["num_samples"] == 2
-    eval_main(["--checkpoint", checkpoint, "--sweep", "1,2", "episodes=1", "max_steps=3", "videos=0"])
+    eval_main(["--checkpoint", checkpoint, "--sweep", "1", "2", *EVAL_TINY, "--eval.videos", "0"])
     sweep = json.loads((tmp_path / "g/eval/latest/sweep.json").read_text())
     assert sweep["2"]["env_id"] == "hecrl_envs:HECRL/PPP-Cube-2-v0" and sweep["2"]["num_subgoals"] == 28
-    eval_main(["--checkpoint", checkpoint, "--variant", "ec-iql", "episodes=1", "max_steps=4", "videos=1"])
+    eval_main(["--checkpoint", checkpoint, "--variant", "ec-iql", *EVAL_TINY, "--eval.videos", "1"])
     assert (tmp_path / "g/eval/latest/episode_000.mp4").stat().st_size > 1000
     for bad, message in [
-        (["sgiql.num_samples=0"], "num_samples must be >= 1, got 0"),
-        (["sgiql.subgoal_interval=0"], "subgoal_interval must be >= 1, got 0"),
-        (["sgiql.num_sample=3"], "did you mean 'num_samples'"),
+        (["--sgiql.num-samples", "0"], "num_samples must be >= 1, got 0"),
+        (["--sgiql.subgoal-interval", "0"], "subgoal_interval must be >= 1, got 0"),
+        (["--sgiql.num-sample", "3"], "--sgiql.num-samples"),
+        (["--sgiql.diffuser.layers", "3"], "--sgiql.diffuser.layers"),  # a training key: not offered
     ]:
         with pytest.raises(SystemExit):
             eval_main(["--checkpoint", checkpoint, *bad])

@@ -117,7 +117,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     rng = np.random.default_rng(0)
     kills = 0
     for attempt in range(3):
-        command = [sys.executable, "-m", "hecrl_data.collect", *args] + (["--resume"] if attempt else [])
+        command = [sys.executable, "-m", "hecrl_data.cli.collect", *args] + (["--resume"] if attempt else [])
         proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         before = len(list((out / "episodes").glob("*.zip"))) if (out / "episodes").exists() else 0
         deadline = time.time() + 120
@@ -138,7 +138,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     assert kills >= 1
     assert sum(map(len, Dataset(out).missing().values())) > 0 or kills < 3
     done = subprocess.run(
-        [sys.executable, "-m", "hecrl_data.collect", *args, "--resume"], capture_output=True, text=True
+        [sys.executable, "-m", "hecrl_data.cli.collect", *args, "--resume"], capture_output=True, text=True
     )
     assert done.returncode == 0, done.stderr[-2000:]
     resumed = Dataset(out)
@@ -192,7 +192,9 @@ def test_corrupted_and_truncated_chunks_are_reported_with_their_file(state_datas
     with pytest.raises(DatasetError, match="train-000004.zip"):
         Dataset(ds.root).episode(4)
     cli = subprocess.run(
-        [sys.executable, "-m", "hecrl_data.cli", "validate", str(ds.root)], capture_output=True, text=True
+        [sys.executable, "-m", "hecrl_data.cli.data", "validate", str(ds.root)],
+        capture_output=True,
+        text=True,
     )
     assert cli.returncode == 1 and "train-000002.zip" in cli.stderr
 
@@ -211,7 +213,8 @@ def test_unregistered_env_id_in_a_dataset(state_dataset, tmp_path):
 def test_hecrl_data_never_imports_hecrl_envs():
     code = (
         "import sys\n"
-        "import hecrl_data.cli, hecrl_data.collect, hecrl_data.dataset, hecrl_data.envs\n"
+        "import hecrl_data.cli.collect, hecrl_data.cli.data\n"
+        "import hecrl_data.collect, hecrl_data.dataset, hecrl_data.envs\n"
         "import hecrl_data.minari_io, hecrl_data.pool, hecrl_data.sampler\n"
         "print('hecrl_envs' in sys.modules)\n"
     )
@@ -222,7 +225,7 @@ def test_hecrl_data_never_imports_hecrl_envs():
 
 def test_cli_help_and_kwargs(tmp_path):
     help_text = subprocess.run(
-        [sys.executable, "-m", "hecrl_data.collect", "--help"], capture_output=True, text=True
+        [sys.executable, "-m", "hecrl_data.cli.collect", "--help"], capture_output=True, text=True
     )
     assert (
         help_text.returncode == 0 and "--val-fraction" in help_text.stdout and "--resume" in help_text.stdout

@@ -1,9 +1,11 @@
-"""Experiment configs: dataclasses with one docstring per field, presets, files and key=value overrides.
+"""Experiment configs: dataclasses with one docstring per field, presets, files and dotted-key overrides.
 
 A run is described by ``TrainConfig``. It is built from (in order): the defaults, the named ``preset``
-(the paper's hyperparameters for one (environment, agent) pair), a config file (TOML or JSON, the same
-keys), then ``key=value`` overrides on the command line, with dotted keys for nested fields
-(``iql.alpha=0.2``). Unknown keys are an error that suggests the nearest valid key.
+(the paper's hyperparameters for one (environment, agent) pair), a config file (TOML or JSON), then
+overrides. Files, presets and this module's functions name fields by dotted keys for nested groups
+(``iql.alpha``; ``build_config(overrides=["iql.alpha=0.2"])``, ``set_key(config, "iql.alpha", 0.2)``);
+on the command line the same fields are flags (``hecrl-train --iql.alpha 0.2``, ``hecrl_agents.cli``).
+Unknown keys are an error that suggests the nearest valid key.
 """
 
 from __future__ import annotations
@@ -14,13 +16,15 @@ import json
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from hecrl_agents.ec_agents import SGIQLConfig
 from hecrl_agents.ec_diffuser import ECDiffuserConfig
 from hecrl_agents.eit import EITConfig
 from hecrl_agents.iql import IQLConfig
 
-AGENTS = ("gciql", "hiql", "ec-iql", "ec-sgiql", "ec-diffuser")
+AgentName = Literal["gciql", "hiql", "ec-iql", "ec-sgiql", "ec-diffuser"]
+AGENTS = typing.get_args(AgentName)
 ENTITY_AGENTS = ("ec-iql", "ec-sgiql", "ec-diffuser")
 
 
@@ -46,10 +50,10 @@ class TrainConfig:
 
     dataset: str = ""
     """Dataset directory (made by hecrl-collect)."""
-    agent: str = "gciql"
+    agent: AgentName = "gciql"
     """Which agent: gciql, hiql (flat MLPs), ec-iql, ec-sgiql (EIT; the paper's method) or ec-diffuser."""
     preset: str | None = None
-    """Named hyperparameter preset (see PRESETS), applied before the file and the overrides."""
+    """Hyperparameter preset (hecrl-train --help lists them), applied before the config file and the flags."""
     out: str = "runs/train"
     """Run directory: config.json, checkpoints/, tensorboard/, eval/."""
     steps: int = 100_000
@@ -223,6 +227,10 @@ def all_keys(cls=TrainConfig, prefix: str = "") -> list[str]:
 def _convert(value, kind, key: str):
     origin = typing.get_origin(kind)
     args = [a for a in typing.get_args(kind) if a is not type(None)]
+    if origin is Literal:
+        if value in args:
+            return value
+        raise ConfigError(f"{key}={value!r} is not one of {tuple(args)}")
     if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
         if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
             return None
@@ -329,10 +337,13 @@ def build_config(
             raise ConfigError(f"unknown preset {preset!r}{hint}; presets: {', '.join(PRESETS)}")
         for key, value in PRESETS[preset].items():
             set_key(config, key, value)
-    for key, value in merged.items():
+    return apply(config, merged)
+
+
+def apply(config, mapping: dict):
+    """Set every dotted key of ``mapping`` on the config dataclass ``config`` (``set_key``); returns it."""
+    for key, value in mapping.items():
         set_key(config, key, value)
-    if config.agent not in AGENTS:
-        raise ConfigError(f"agent={config.agent!r} is not one of {AGENTS}")
     return config
 
 

@@ -1,4 +1,4 @@
-"""Evaluation through Gymnasium, as the paper scores it, and ``hecrl-eval``.
+"""Evaluation through Gymnasium, as the paper scores it (``hecrl-eval`` is in ``hecrl_agents.cli.eval``).
 
 Each episode resets with a fixed seed, runs to the step limit (never stopping at the goal) and is
 scored by the *last* step's info: ``is_success``, ``success_fraction`` (and ``final_coverage`` where the
@@ -9,16 +9,13 @@ the env's front view with the goal frame beside it.
 from __future__ import annotations
 
 import json
-import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from hecrl_agents.config import ConfigError, EvalConfig, parse_overrides, set_key
-from hecrl_agents.malloc import tune_malloc
+from hecrl_agents.config import ConfigError, EvalConfig, set_key
 from hecrl_data.envs import make_env
 
 
@@ -155,134 +152,3 @@ def apply_overrides(agent, config: EvalConfig, overrides: dict) -> None:
             sgiql.check()
         else:
             set_key(config, key, value)
-
-
-def main(argv: list[str] | None = None) -> None:
-    """hecrl-eval --checkpoint FILE [options] [key=value ...]: evaluate a checkpoint in its env.
-
-    key=value: EvalConfig keys (episodes=100 max_steps=1000 videos=3) and, for EC-SGIQL, the test-time
-    subgoal keys (sgiql.num_samples=64 sgiql.reachability_threshold=-25 ...)."""
-    import argparse
-
-    from hecrl_agents.ec_agents import ECIQL, ECSGIQL, combine
-    from hecrl_agents.train import load_agent
-
-    parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("--checkpoint", required=True, help="a latest.pt or best.pt written by hecrl-train")
-    parser.add_argument(
-        "--out", default=None, help="where metrics.json and videos go (default: beside the checkpoint)"
-    )
-    parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument(
-        "--subgoal-checkpoint",
-        default=None,
-        help="EC-SGIQL from two runs: the low level of --checkpoint (EC-IQL or EC-SGIQL) and the "
-        "subgoal model of this one",
-    )
-    parser.add_argument(
-        "--variant", choices=sorted(VARIANTS), default=None, help="EC-SGIQL test-time ablation"
-    )
-    parser.add_argument(
-        "--factoredness",
-        type=int,
-        default=None,
-        metavar="PAIRS",
-        help="instead of episodes: modified entities per first subgoal over PAIRS random (start, goal) pairs",
-    )
-    parser.add_argument(
-        "--sweep", default=None, metavar="COUNTS", help="object counts to evaluate on, e.g. 1,2,3,4,5,6"
-    )
-    parser.add_argument(
-        "--encoder",
-        default=None,
-        metavar="CKPT",
-        help="image agents: the encoder checkpoint, if it moved since the latent dataset was encoded",
-    )
-    parser.add_argument("overrides", nargs="*", help="key=value, see above")
-    args = parser.parse_args(argv)
-    tune_malloc()  # reuse freed activation memory: faster on CPU (see hecrl_agents.malloc)
-    try:
-        agent, checkpoint = load_agent(args.checkpoint, args.device)
-        if args.subgoal_checkpoint:
-            source, _ = load_agent(args.subgoal_checkpoint, args.device)
-            if not isinstance(agent, ECIQL) or not isinstance(source, ECSGIQL):
-                raise ConfigError(
-                    "--subgoal-checkpoint combines an EC-IQL/EC-SGIQL --checkpoint with an EC-SGIQL "
-                    "subgoal run; "
-                    f"got {type(agent).__name__} and {type(source).__name__}"
-                )
-            agent = combine(agent, source)
-        elif isinstance(agent, ECSGIQL) and not agent.sgiql.train_agent:
-            raise ConfigError(
-                f"{args.checkpoint} holds only a trained diffuser (sgiql.train_agent=false); evaluate it as "
-                "--checkpoint LOW_LEVEL.pt --subgoal-checkpoint THIS.pt"
-            )
-        config = EvalConfig(**checkpoint["config"]["eval"])
-        if args.variant:
-            if not hasattr(agent, "sgiql"):
-                raise ConfigError(
-                    f"--variant needs an EC-SGIQL agent; the checkpoint holds {type(agent).__name__}"
-                )
-            if agent.sgiql.generator == "awr" and args.variant in ("max-value", "random-sample"):
-                raise ConfigError(
-                    f"--variant {args.variant} selects among diffusion samples; this is an AWR agent"
-                )
-            for key, value in VARIANTS[args.variant].items():
-                setattr(agent.sgiql, key, value)
-        apply_overrides(agent, config, parse_overrides(args.overrides))
-        counts = [int(n) for n in args.sweep.split(",")] if args.sweep else None
-        if checkpoint.get("encoder") and (counts or args.factoredness is not None):
-            raise ConfigError(
-                "--sweep and --factoredness work on state checkpoints only; this agent was trained on "
-                "encoded images (evaluate it with plain hecrl-eval --checkpoint ...)"
-            )
-    except (ConfigError, FileNotFoundError, RuntimeError, ValueError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
-    env_id = config.env_id or checkpoint["env_id"]
-    out = (
-        Path(args.out)
-        if args.out
-        else Path(args.checkpoint).parent.parent / "eval" / Path(args.checkpoint).stem
-    )
-    report = {"env_id": env_id, "eval": asdict(config)}
-    if hasattr(agent, "sgiql"):
-        report["sgiql"] = asdict(agent.sgiql)
-    try:
-        with torch.no_grad():
-            if args.factoredness is not None:
-                from hecrl_agents.generalisation import factoredness
-
-                report["factoredness"] = factoredness(
-                    agent, env_id, checkpoint["env_kwargs"], args.factoredness
-                )
-                out.mkdir(parents=True, exist_ok=True)
-                (out / "factoredness.json").write_text(json.dumps(report, indent=2))
-                written = out / "factoredness.json"
-            elif counts:
-                from hecrl_agents.generalisation import generalisation_sweep
-
-                report["sweep"] = generalisation_sweep(
-                    agent, env_id, checkpoint["env_kwargs"], counts, config, out
-                )
-                written = out / "sweep.json"
-            else:
-                report["metrics"] = evaluate(
-                    agent,
-                    env_id,
-                    checkpoint["env_kwargs"],
-                    config,
-                    out,
-                    encoder=checkpoint.get("encoder"),
-                    encoder_checkpoint=args.encoder,
-                )
-                written = out / "metrics.json"
-    except (ValueError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
-    print(json.dumps(report, indent=2))
-    print(f"wrote {written}")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,7 +1,7 @@
-"""``hecrl-train pipeline``: the image-based pipeline end to end, in one command.
+"""The image-based pipeline end to end, in one call (``hecrl-train pipeline``, in ``hecrl_agents.cli``).
 
-    hecrl-train pipeline out=runs/pipeline                       # PPP-Cube-1, DLP + EC-IQL, tiny sizes
-    hecrl-train pipeline out=runs/pipeline-vq encoder=vqvae agent=gciql
+    hecrl-train pipeline --out runs/pipeline                       # PPP-Cube-1, DLP + EC-IQL, tiny sizes
+    hecrl-train pipeline --out runs/pipeline-vq --encoder vqvae --agent gciql
 
 Stages, each written under ``out`` and skipped (or resumed) when a later run finds it done:
 
@@ -23,7 +23,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from hecrl_agents.config import ConfigError, parse_overrides, set_key
+from hecrl_agents.config import ConfigError
 
 
 @dataclass
@@ -105,21 +105,19 @@ def train_encoder(config: PipelineConfig, root: Path, pixels) -> Path:
     from hecrl_agents.encoders.training import EncoderTrainer
 
     kind = config.encoder
-    overrides = [
-        f"preset=smoke/{kind}",
-        f"dataset={pixels.root}",
-        f"out={root / 'encoder'}",
-        f"steps={config.encoder_steps}",
-        f"device={config.device}",
-        f"seed={config.seed}",
-        f"{kind}.image_size={config.image_size}",
-    ]
+    keys = {
+        "preset": f"smoke/{kind}",
+        "dataset": str(pixels.root),
+        "out": str(root / "encoder"),
+        "steps": config.encoder_steps,
+        "device": config.device,
+        "seed": config.seed,
+        f"{kind}.image_size": config.image_size,
+    }
     if kind == "dlp":
-        overrides += [
-            f"dlp.num_particles={config.particles}",
-            f"dlp.glimpse_size={max(8, config.image_size // 4)}",
-        ]
-    EncoderTrainer(*build_encoder_config(None, overrides)).run()
+        keys["dlp.num_particles"] = config.particles
+        keys["dlp.glimpse_size"] = max(8, config.image_size // 4)
+    EncoderTrainer(*build_encoder_config(base=keys)).run()
     return root / "encoder" / "checkpoints" / "latest.pt"
 
 
@@ -127,28 +125,28 @@ def train_agent(config: PipelineConfig, root: Path, latent) -> dict:
     from hecrl_agents.config import build_config
     from hecrl_agents.train import Trainer
 
-    overrides = [
-        f"preset=ppp-cube-image/{config.agent}",
-        f"dataset={latent.root}",
-        f"out={root / 'agent'}",
-        f"steps={config.agent_steps}",
-        f"eval_every={config.agent_steps}",
-        f"log_every={max(1, config.agent_steps // 10)}",
-        f"batch_size={config.agent_batch_size}",
-        "iql.hidden_dim=128",
-        "iql.num_layers=2",
-        f"eval.episodes={config.eval_episodes}",
-        f"eval.max_steps={config.eval_max_steps}",
-        "eval.videos=1",
-        f"device={config.device}",
-        f"seed={config.seed}",
-        "subgoal_steps=10",
-    ]
+    keys = {
+        "preset": f"ppp-cube-image/{config.agent}",
+        "dataset": str(latent.root),
+        "out": str(root / "agent"),
+        "steps": config.agent_steps,
+        "eval_every": config.agent_steps,
+        "log_every": max(1, config.agent_steps // 10),
+        "batch_size": config.agent_batch_size,
+        "iql.hidden_dim": 128,
+        "iql.num_layers": 2,
+        "eval.episodes": config.eval_episodes,
+        "eval.max_steps": config.eval_max_steps,
+        "eval.videos": 1,
+        "device": config.device,
+        "seed": config.seed,
+        "subgoal_steps": 10,
+    }
     if config.agent in ENTITY:
-        overrides += ["eit.hidden_dim=64", "eit.embed_dim=32", "eit.heads=4"]
+        keys.update({"eit.hidden_dim": 64, "eit.embed_dim": 32, "eit.heads": 4})
     if config.agent == "ec-sgiql":
-        overrides += ["sgiql.num_samples=16", "sgiql.diffuser.layers=2", "sgiql.subgoal_interval=10"]
-    trainer = Trainer(build_config(overrides=overrides))
+        keys.update({"sgiql.num_samples": 16, "sgiql.diffuser.layers": 2, "sgiql.subgoal_interval": 10})
+    trainer = Trainer(build_config(base=keys))
     return trainer.run()
 
 
@@ -171,28 +169,18 @@ def run(config: PipelineConfig) -> dict:
     t = time.perf_counter()
     metrics = train_agent(config, root, latent)
     times["agent_s"] = time.perf_counter() - t
+    agent_checkpoint = root / "agent" / "checkpoints" / "latest.pt"
     summary = {
         "config": asdict(config),
         "pixels": str(pixels.root),
         "encoder_checkpoint": str(checkpoint),
         "reconstructions": str(root / "encoder" / "images"),
         "latent": str(latent.root),
-        "agent_checkpoint": str(root / "agent" / "checkpoints" / "latest.pt"),
+        "agent_checkpoint": str(agent_checkpoint),
         "eval_from_pixels": metrics,
         "videos": str(root / "agent" / "eval"),
         "seconds": {k: round(v, 1) for k, v in times.items()},
-        "evaluate_again": f"hecrl-eval --checkpoint {root / 'agent/checkpoints/latest.pt'} episodes=10",
+        "evaluate_again": f"hecrl-eval --checkpoint {agent_checkpoint} --eval.episodes 10",
     }
     (root / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def main(argv: list[str]) -> int:
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
-        return 0
-    config = PipelineConfig()
-    for key, value in parse_overrides(argv).items():
-        set_key(config, key, value)
-    print(json.dumps(run(config), indent=2))
-    return 0

@@ -1,7 +1,5 @@
-"""``hecrl-train``: offline training of GCIQL, HIQL, EC-IQL, EC-SGIQL or EC-Diffuser on a hecrl-data dataset.
-
-    hecrl-train [--config FILE] [key=value ...]       e.g. preset=ppp-cube-state/gciql dataset=data/ppp3
-    hecrl-train encoder|encode|pipeline key=value ... image encoders (see hecrl_agents.encoders.cli)
+"""Offline training of GCIQL, HIQL, EC-IQL, EC-SGIQL or EC-Diffuser on a hecrl-data dataset (``Trainer``;
+the ``hecrl-train`` command is ``hecrl_agents.cli.train``), and building or loading agents.
 
 The run directory (``out``) holds ``config.json``, ``checkpoints/{latest,best}.pt``, ``tensorboard/``
 and ``eval/step_<n>/`` (metrics.json and videos). Running the same command again resumes from
@@ -12,7 +10,6 @@ run draws the same batches and makes the same updates as an uninterrupted one.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -21,12 +18,9 @@ import torch
 from tqdm import tqdm
 
 from hecrl_agents.config import (
-    AGENTS,
     ENTITY_AGENTS,
     ConfigError,
     TrainConfig,
-    all_keys,
-    build_config,
     config_from_dict,
     to_dict,
 )
@@ -34,10 +28,8 @@ from hecrl_agents.ec_agents import ECIQL, ECSGIQL
 from hecrl_agents.ec_diffuser import ECDiffuser, window_stats
 from hecrl_agents.evaluate import evaluate
 from hecrl_agents.iql import GCIQL, HIQL
-from hecrl_agents.malloc import tune_malloc
 from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_data.dataset import Dataset
-from hecrl_data.episode_file import DatasetError
 from hecrl_data.sampler import GoalConditionedSampler, SamplerConfig
 from hecrl_data.windows import WindowSampler
 
@@ -55,7 +47,7 @@ POSTFIX = ("value/mean", "actor/loss", "diffuser/loss", "goal_actor/loss", "loss
 def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(
-            f"device={name!r} but CUDA is not available here (torch {torch.__version__}); use device=cpu"
+            f"device={name!r} but CUDA is not available here (torch {torch.__version__}); use --device cpu"
         )
     if name != "cpu" and not name.startswith("cuda"):
         raise ConfigError(f"device={name!r}: expected cpu or cuda[:N]")
@@ -202,7 +194,7 @@ class Trainer:
         if saved != current:
             diff = sorted(k for k in current if saved.get(k) != current[k])
             raise ConfigError(
-                f"{self.out} holds a run with different settings ({', '.join(diff)}); use a new out="
+                f"{self.out} holds a run with different settings ({', '.join(diff)}); use a new --out"
             )
         self.agent.load_checkpoint(checkpoint)
         self.step = checkpoint["step"]
@@ -277,46 +269,3 @@ class Trainer:
     def can_act(self) -> bool:
         """False for an EC-SGIQL run that trains only the diffuser (``sgiql.train_agent=false``)."""
         return self.config.agent != "ec-sgiql" or self.config.sgiql.train_agent
-
-
-def main(argv: list[str] | None = None) -> None:
-    import argparse
-
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] in ("encoder", "encode", "pipeline"):  # image encoders: hecrl_agents.encoders.cli
-        from hecrl_agents.encoders.cli import main as encoders_main
-
-        encoders_main(argv[0], argv[1:])
-        return
-
-    parser = argparse.ArgumentParser(
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="keys: " + ", ".join(all_keys()) + f"\nagents: {', '.join(AGENTS)}",
-    )
-    parser.add_argument("--config", default=None, help="a .toml or .json file of config keys")
-    parser.add_argument("--device", default=None, help="cpu or cuda (the same as the key device=...)")
-    parser.add_argument(
-        "overrides", nargs="*", help="key=value, e.g. preset=smoke/gciql dataset=DIR iql.alpha=0.2"
-    )
-    args = parser.parse_args(argv)
-    tune_malloc()  # reuse freed activation memory: faster on CPU (see hecrl_agents.malloc)
-    try:
-        overrides = args.overrides + ([f"device={args.device}"] if args.device else [])
-        config = build_config(args.config, overrides)
-        if not config.dataset:
-            raise ConfigError("no dataset: pass dataset=DIR (a directory made by hecrl-collect)")
-        trainer = Trainer(config)
-        final = trainer.run()
-    except (ConfigError, DatasetError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
-    print(json.dumps({"final_eval": final, "run": str(trainer.out)}, indent=2))
-    print(
-        f"checkpoints in {trainer.out / 'checkpoints'}, metrics and videos in {trainer.out / 'eval'}, "
-        f"TensorBoard logs in {trainer.out / 'tensorboard'}"
-    )
-
-
-if __name__ == "__main__":
-    main()

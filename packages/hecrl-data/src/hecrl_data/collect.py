@@ -1,4 +1,4 @@
-"""``hecrl-collect``: run an environment's scripted policy into a dataset directory.
+"""Collection: run an environment's scripted policy into a dataset directory.
 
 Every episode is determined by (seed, split, index) alone: its env seed and policy seed come from
 ``numpy.random.SeedSequence([seed, split, index])``. Workers (one env each) write the episode files
@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tyro
 from tqdm import tqdm
 
 from hecrl_data.dataset import SPLITS, Dataset, episode_path, write_metadata
@@ -271,13 +270,3 @@ def _run(results, metadata: dict, transitions: dict, root: Path, bar: tqdm) -> N
             raise DatasetError(f"episode keys changed during collection: {keys} vs {metadata['keys']}")
         transitions[split] += length
         bar.update(length)
-
-
-def main(argv: list[str] | None = None) -> None:
-    config = tyro.cli(CollectConfig, args=argv)
-    dataset = collect(config)
-    print(json.dumps({k: v for k, v in dataset.summary().items() if k != "keys"}, indent=2))
-
-
-if __name__ == "__main__":
-    main()

@@ -1,7 +1,7 @@
-"""A scripted rollout that shows an environment working: ``hecrl-envs-demo``.
+"""A scripted rollout that shows an environment working (``hecrl-envs-demo``, in ``hecrl_envs.cli.demo``).
 
 Runs the env's scripted data-collection policy for one episode with pixel observations and writes,
-into ``--out``:
+into ``out``:
 
 - ``rollout.mp4``: the two camera views side by side, one frame per step;
 - ``views.png``: top row the first observation's views, bottom row the goal's views;
@@ -10,8 +10,8 @@ into ``--out``:
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -19,7 +19,21 @@ import imageio.v3 as iio
 import numpy as np
 from tqdm import tqdm
 
-import hecrl_envs  # noqa: F401  (registers the IDs)
+import hecrl_envs  # registers the IDs
+
+
+@dataclass
+class DemoConfig:
+    """Record one episode of an environment's scripted collection policy on pixel observations."""
+
+    env_id: str = "HECRL/PPP-Cube-3-v0"
+    """Any HECRL ID (hecrl_envs.ENV_IDS)."""
+    seed: int = 0
+    """Seeds the env and the scripted policy."""
+    steps: int = 200
+    """Steps to roll out (the episode limit caps it)."""
+    out: Path = Path("runs/demo")
+    """Folder for rollout.mp4, views.png and summary.json."""
 
 
 def tile(views: np.ndarray) -> np.ndarray:
@@ -27,7 +41,13 @@ def tile(views: np.ndarray) -> np.ndarray:
     return np.concatenate(list(views), axis=1)
 
 
-def run(env_id: str, seed: int, steps: int, out: Path) -> dict:
+def run(config: DemoConfig) -> dict:
+    """Roll out ``config.steps`` scripted steps and write the video, the views and the summary."""
+    env_id, seed, steps, out = config.env_id, config.seed, config.steps, Path(config.out)
+    if env_id not in hecrl_envs.ENV_IDS:
+        raise ValueError(f"env_id {env_id!r} is not one of {', '.join(hecrl_envs.ENV_IDS)}")
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
     env = gym.make(env_id, obs_type="pixels")
     collection_kwargs = getattr(env.unwrapped, "collection_env_kwargs", None)
     if collection_kwargs:  # e.g. Scene: random scenes, as hecrl-collect makes them
@@ -63,27 +83,3 @@ def run(env_id: str, seed: int, steps: int, out: Path) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     env.close()
     return summary
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--env-id", default="HECRL/PPP-Cube-3-v0", help="any HECRL ID")
-    parser.add_argument("--seed", type=int, default=0, help="seeds the env and the scripted policy")
-    parser.add_argument(
-        "--steps", type=int, default=200, help="steps to roll out (the episode limit caps it)"
-    )
-    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="folder for the video and images")
-    args = parser.parse_args(argv)
-    if args.env_id not in hecrl_envs.ENV_IDS:
-        parser.error(f"--env-id {args.env_id!r} is not one of {', '.join(hecrl_envs.ENV_IDS)}")
-    if args.steps < 1:
-        parser.error(f"--steps must be >= 1, got {args.steps}")
-    summary = run(args.env_id, args.seed, args.steps, args.out)
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {args.out / 'rollout.mp4'}, {args.out / 'views.png'} and {args.out / 'summary.json'}")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,8 +1,10 @@
-"""``hecrl-train encoder`` settings: a dataclass, per-env presets, and key=value overrides.
+"""Image-encoder settings: ``EncoderTrainConfig`` and per-env presets (``hecrl-train encoder``), and
+``EncodeConfig`` (``hecrl-train encode``).
 
-Training keys (``steps=``, ``batch_size=`` ...) are fields of ``EncoderTrainConfig``; model keys are
-prefixed by the model kind and set fields of its config dataclass (``dlp.num_particles=24``,
-``vqvae.base_channels=8``, ``vqvae.channel_mult=1,2,2``).
+Training keys (``steps``, ``batch_size`` ...) are fields of ``EncoderTrainConfig``; model keys are
+prefixed by the model kind and set fields of its config dataclass (dotted keys ``dlp.num_particles``,
+``vqvae.base_channels``, ``vqvae.channel_mult`` = "1,2,2" or [1, 2, 2] in files and presets; on the
+command line ``--dlp.num-particles 24``, ``--vqvae.channel-mult 1 2 2``).
 
 The reference schedules by epochs of its truncated data (quirk Q10: DLP saw 400 images per episode
 folder, VQ-VAE 50). Here an epoch is all frames, so the schedule is in steps: ``steps_per_epoch`` is
@@ -17,10 +19,12 @@ import dataclasses
 import difflib
 import typing
 from dataclasses import dataclass
+from typing import Literal
 
 from hecrl_agents.config import ConfigError, parse_overrides, read_file, set_key
 
-MODELS = ("dlp", "vqvae")
+ModelName = Literal["dlp", "vqvae"]
+MODELS = typing.get_args(ModelName)
 
 
 @dataclass
@@ -29,10 +33,10 @@ class EncoderTrainConfig:
 
     dataset: str = ""
     """Pixel dataset directory (hecrl-collect ... --obs-type pixels)."""
-    model: str = "dlp"
+    model: ModelName = "dlp"
     """Which encoder: dlp (entity particles) or vqvae (flat latents)."""
     preset: str | None = None
-    """Named preset (see ENCODER_PRESETS), applied before the file and the overrides."""
+    """Preset (hecrl-train encoder --help lists them), applied before the config file and the flags."""
     out: str = "runs/encoder"
     """Run directory: config.json, checkpoints/, losses.csv, tensorboard/, images/."""
     steps: int = 100_000
@@ -78,6 +82,26 @@ class EncoderTrainConfig:
     """Write checkpoints/latest.pt every this many updates (and at the end)."""
     block_images: int = 2048
     """Images decompressed and shuffled together (shuffle window; about 100 MB at 128x128)."""
+
+
+@dataclass
+class EncodeConfig:
+    """Write a latent dataset from a pixel dataset with a trained encoder."""
+
+    encoder: str = ""
+    """Encoder checkpoint (hecrl-train encoder writes RUN/checkpoints/{latest,best}.pt)."""
+    dataset: str = ""
+    """Pixel dataset directory."""
+    out: str = ""
+    """Latent dataset directory to write (running again completes an interrupted one)."""
+    device: str = "cpu"
+    """cpu or cuda."""
+    precision: str = "auto"
+    """fp32, bf16 or auto (bf16 where native); recorded, and used again when hecrl-eval encodes online."""
+    batch_size: int = 64
+    """Images per encoder call."""
+    allow_other_env: bool = False
+    """Encode with an encoder trained on another env's images (normally an error)."""
 
 
 _REF_EPOCH_DLP = {"ppp-cube": 2_500 * 400 // 32, "scene": 333 * 400 // 32, "push-tetris": 833 * 400 // 32}
@@ -135,7 +159,7 @@ def _model_config_class(model: str):
 
 
 # DLPConfig fields for users of dlp.make_optimizer / stage_flags; hecrl-train encoder has its own keys.
-_TRAINER_OWNED = {
+TRAINER_OWNED = {
     "lr": "lr",
     "adam_eps": "adam_eps",
     "lr_decay": "lr_decay",
@@ -146,10 +170,10 @@ _TRAINER_OWNED = {
 
 def _set_model_key(config, key: str, value) -> None:
     name = key.split(".", 1)[1]
-    if key.startswith("dlp.") and name in _TRAINER_OWNED:
+    if key.startswith("dlp.") and name in TRAINER_OWNED:
         raise ConfigError(
             f"{key} is not used by hecrl-train encoder, which schedules training itself: "
-            f"set {_TRAINER_OWNED[name]}=... instead"
+            f"set {TRAINER_OWNED[name]} instead"
         )
     hints = typing.get_type_hints(type(config))
     fields = {f.name for f in dataclasses.fields(config)}
@@ -168,9 +192,12 @@ def _set_model_key(config, key: str, value) -> None:
     set_key(config, name, value)
 
 
-def build_encoder_config(file: str | None = None, overrides: list[str] | None = None):
-    """(EncoderTrainConfig, model config dataclass): defaults, preset, file, then key=value overrides."""
-    merged: dict = {}
+def build_encoder_config(
+    file: str | None = None, overrides: list[str] | None = None, base: dict | None = None
+):
+    """(EncoderTrainConfig, model config dataclass): defaults, preset, ``base`` (a dotted-key mapping),
+    ``file``, then ``overrides`` (``key=value`` strings)."""
+    merged: dict = dict(base or {})
     if file:
         merged.update(read_file(file))
     merged.update(parse_overrides(overrides or []))
@@ -192,16 +219,20 @@ def build_encoder_config(file: str | None = None, overrides: list[str] | None = 
             model_keys[key] = value
         else:
             set_key(train, key, value)
-    if train.model not in MODELS:
-        raise ConfigError(f"model={train.model!r} is not one of {MODELS}")
     wrong = sorted(k for k in model_keys if not k.startswith(train.model + "."))
     if wrong:
         raise ConfigError(f"keys {wrong} are for another model than model={train.model}")
     model_config = _model_config_class(train.model)()
     for key, value in model_keys.items():
         _set_model_key(model_config, key, value)
-    try:  # re-validate (dataclass __post_init__ checks)
-        model_config = type(model_config).from_dict(model_config.to_dict())
+    return train, validated(train, model_config)
+
+
+def validated(train: EncoderTrainConfig, model_config):
+    """``model_config`` rebuilt through its class's checks (``from_dict``, ``__post_init__``)."""
+    if train.model not in MODELS:
+        raise ConfigError(f"model={train.model!r} is not one of {MODELS}")
+    try:
+        return _model_config_class(train.model).from_dict(model_config.to_dict())
     except (TypeError, ValueError) as error:
         raise ConfigError(f"{train.model} settings: {error}") from error
-    return train, model_config
