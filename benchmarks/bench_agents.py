@@ -6,7 +6,7 @@ and without ``torch.compile``. Batches are random arrays of the shapes a PPP-Cub
 scale, the issue quotes the paper's reference code at about 88 ms per flat-state GCIQL update (eager,
 float32) on this CPU; our own float32 eager update is measured here as the in-run baseline.
 
-    uv run python benchmarks/bench_agents.py            # appends to docs/benchmarks.md
+    uv run python benchmarks/bench_agents.py            # records the run (benchmarks/report.py)
     uv run python benchmarks/bench_agents.py --quick    # fewer updates, no compile, prints only
 """
 

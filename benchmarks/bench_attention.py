@@ -7,7 +7,7 @@
 3. One EIT value forward + backward at batch 512 in a fresh process, with and without the malloc
    tuning (separate processes: the thresholds are process-wide).
 
-    uv run python benchmarks/bench_attention.py     # appends to docs/benchmarks.md
+    uv run python benchmarks/bench_attention.py     # records the run (benchmarks/report.py)
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ compresses them in chunks of ~1 MB (the dataset's chunk size) with each candidat
 - zlib levels 1 and 6 (what ``np.savez_compressed`` and HDF5's gzip filter use);
 - lzma preset 1 (slow, for scale).
 
-    uv run python benchmarks/bench_compression.py            # appends the table to docs/benchmarks.md
+    uv run python benchmarks/bench_compression.py            # records the run (benchmarks/report.py)
     uv run python benchmarks/bench_compression.py --quick    # fewer frames, prints only
 """
 

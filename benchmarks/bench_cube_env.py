@@ -23,8 +23,8 @@ timings 1-5 take turns of 100 steps (all of them on the same seeds and actions),
 per turn, and the table reports medians over turns, so a slow spell of the machine hits both sides of a
 ratio alike and a hiccup does not move the result.
 
-    .venv/bin/python benchmarks/bench_cube_env.py          # full run (~2 min), appends to docs/benchmarks.md
-    .venv/bin/python benchmarks/bench_cube_env.py --quick  # smoke run (~20 s), never appends
+    .venv/bin/python benchmarks/bench_cube_env.py          # full run (~2 min), recorded in docs/benchmarks.md
+    .venv/bin/python benchmarks/bench_cube_env.py --quick  # smoke run (~20 s), records nothing
 """
 
 from __future__ import annotations

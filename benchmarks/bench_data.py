@@ -32,8 +32,8 @@ under /tmp that is removed at the end):
 
 Timings on shared machines are noisy, so absolute numbers only describe this run.
 
-    .venv/bin/python benchmarks/bench_data.py          # full run (~11 min), appends to docs/benchmarks.md
-    .venv/bin/python benchmarks/bench_data.py --quick  # smoke run (~1.5 min), never appends
+    .venv/bin/python benchmarks/bench_data.py          # full run (~11 min), recorded in docs/benchmarks.md
+    .venv/bin/python benchmarks/bench_data.py --quick  # smoke run (~1.5 min), records nothing
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ For scale, the issue quotes the paper's reference code on this CPU (eager, synth
 inputs): 640 ms per EC-SGIQL update (V 120, Q 180, pi 120, diffuser 330), 360 ms per EC-IQL update,
 650 ms per subgoal selection with N = 256. Quoted, not measured here.
 
-    uv run python benchmarks/bench_ec_agents.py            # appends to docs/benchmarks.md
+    uv run python benchmarks/bench_ec_agents.py            # records the run (benchmarks/report.py)
     uv run python benchmarks/bench_ec_agents.py --quick    # fewer repetitions, prints only
 """
 

@@ -8,7 +8,7 @@ this 2-core CPU as quoted in the issue / spec 7.4 (fp32, 2 threads; quoted, not 
 VQ-VAE encode 190 ms per image at batch 32; DLP encode 250 ms per image at batch 32 and about 1300 ms
 at batch 1; DLP training step 60 s at batch 32.
 
-    uv run python benchmarks/bench_encoders.py                 # appends to docs/benchmarks.md
+    uv run python benchmarks/bench_encoders.py                 # records the run (benchmarks/report.py)
     uv run python benchmarks/bench_encoders.py --quick         # one repetition, prints only
     uv run python benchmarks/bench_encoders.py --device cuda   # images per second on a GPU
 """

@@ -13,8 +13,8 @@ What is measured (all in one run, on the same machine):
 Random actions in [-1, 1] from a seeded generator; the four envs take turns of 50 steps so that a slow
 spell of the machine hits all of them; times are medians over turns.
 
-    .venv/bin/python benchmarks/bench_scene_env.py          # full run (~4 min), appends to docs/benchmarks.md
-    .venv/bin/python benchmarks/bench_scene_env.py --quick  # smoke run, never appends
+    .venv/bin/python benchmarks/bench_scene_env.py          # full run (~4 min), into docs/benchmarks.md
+    .venv/bin/python benchmarks/bench_scene_env.py --quick  # smoke run, records nothing
 """
 
 from __future__ import annotations

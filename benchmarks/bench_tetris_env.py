@@ -4,7 +4,7 @@ gym-pusht needs pymunk < 7, so it cannot share our environment: the script runs 
 uv environment (``uv run --no-project --with gym-pusht``) and reads its numbers back, in the same run.
 Both take random actions; both produce 128 x 128 images in pixel mode.
 
-    uv run python benchmarks/bench_tetris_env.py          # appends to docs/benchmarks.md
+    uv run python benchmarks/bench_tetris_env.py          # records the run (benchmarks/report.py)
     uv run python benchmarks/bench_tetris_env.py --quick  # fewer steps, prints only
 """
 
