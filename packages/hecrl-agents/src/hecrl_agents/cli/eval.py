@@ -72,7 +72,7 @@ def load(checkpoint: str, device: str, subgoal_checkpoint: str | None, variant: 
         agent = combine(agent, source)
     elif isinstance(agent, ECSGIQL) and not agent.sgiql.train_agent:
         raise ConfigError(
-            f"{checkpoint} holds only a trained diffuser (sgiql.train_agent=false); evaluate it as "
+            f"{checkpoint} holds only a trained diffuser (--sgiql.no-train-agent); evaluate it as "
             "--checkpoint LOW_LEVEL.pt --subgoal-checkpoint THIS.pt"
         )
     if variant:

@@ -120,7 +120,7 @@ def load_encoder(
     if expect_env_id is not None and saved_env is not None and _bare_id(saved_env) != _bare_id(expect_env_id):
         raise EncoderError(
             f"{path} was trained on {saved_env!r} images, not {expect_env_id!r}; "
-            "train an encoder on this env's pixels (hecrl-train encoder dataset=...) "
+            "train an encoder on this env's pixels (hecrl-train encoder --dataset ...) "
             "or pass the right checkpoint"
         )
     config = dict(checkpoint["config"])

@@ -115,7 +115,7 @@ def encode_dataset(
                 raise EncoderError(
                     f"{root} holds latents made with encoder {field}="
                     f"{existing.get('encoder', {}).get(field)!r}; this run has {entry[field]!r}: "
-                    "use the original settings to finish it, or a new out="
+                    "use the original settings to finish it, or a new --out"
                 )
         metadata["created"] = existing.get("created")
     else:

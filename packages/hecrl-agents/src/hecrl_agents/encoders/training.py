@@ -51,7 +51,7 @@ class EncoderTrainer:
 
         self.config, self.model_config = config, model_config
         if not config.dataset:
-            raise ConfigError("no dataset: pass dataset=DIR (a pixel dataset made by hecrl-collect)")
+            raise ConfigError("no dataset: pass --dataset DIR (a pixel dataset made by hecrl-collect)")
         self.device = resolve_device(config.device)
         self.precision = resolve_precision(config.precision, self.device, config.model)
         self.out = Path(config.out)
@@ -65,7 +65,7 @@ class EncoderTrainer:
                 f"{self.dataset.root} holds "
                 f"{self.stream.image_shape[0]}x{self.stream.image_shape[1]} images; "
                 f"the {config.model} config has image_size={model_config.image_size}: "
-                f"pass {config.model}.image_size={size}"
+                f"pass --{config.model}.image-size {size}"
             )
         self.steps_per_epoch = config.steps_per_epoch or math.ceil(
             self.stream.epoch_images / config.batch_size
@@ -154,7 +154,7 @@ class EncoderTrainer:
                 if saved[part].get(k) != current[part][k]
             )
             raise ConfigError(
-                f"{self.out} holds a run with different settings ({', '.join(diff)}); use a new out="
+                f"{self.out} holds a run with different settings ({', '.join(diff)}); use a new --out"
             )
         self.model.load_state_dict(checkpoint["state_dict"])
         self.optimizer.load_state_dict(checkpoint["optimizer"])
@@ -187,7 +187,7 @@ class EncoderTrainer:
             if not torch.isfinite(loss):
                 raise FloatingPointError(
                     f"step {self.step}: the {self.config.model} loss is {float(loss)} ({terms}); "
-                    "lower lr= or use precision=fp32"
+                    "lower --lr or use --precision fp32"
                 )
             (loss * (len(part) / len(x))).backward()
             for key, value in terms.items():
