@@ -217,6 +217,35 @@ def test_eval_defaults_come_from_the_checkpoint_and_only_given_flags_change_them
     assert code == 2 and "--checkpoint" in err
 
 
+def test_rerunning_the_same_train_command_resumes(sgiql_checkpoint, capsys):
+    root = Path(sgiql_checkpoint).parents[2]
+    argv = [
+        "--agent",
+        "gciql",
+        "--dataset",
+        str(root / "data"),
+        "--out",
+        str(root / "again"),
+        "--batch-size",
+        "16",
+    ]
+    argv += [
+        "--iql.hidden-dim",
+        "16",
+        "--iql.num-layers",
+        "1",
+        "--eval.episodes",
+        "1",
+        "--eval.max-steps",
+        "3",
+    ]
+    assert run(train_main, [*argv, "--steps", "2"], capsys)[0] == 0
+    code, out, err = run(train_main, [*argv, "--steps", "4"], capsys)
+    assert code == 0 and "gciql (resumed)" in err and '"step": 4' in out
+    code, _, err = run(train_main, [*argv, "--steps", "4", "--iql.alpha", "0.5"], capsys)
+    assert code == 2 and "holds a run with different settings (iql); use a new --out" in err
+
+
 # ----- the commands the README and docs/ show -----
 def documented_commands() -> list[tuple[str, list[str]]]:
     """(file, argv) of every `uv run hecrl-...` in a code block of README.md and docs/*.md."""

@@ -12,7 +12,6 @@ with --variant applied; only the flags given change them.
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -183,7 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, FileNotFoundError, RuntimeError, ValueError) as error:
         fail(error)
     print(json.dumps(report, indent=2))
-    print(f"wrote {written}", file=sys.stdout)
+    print(f"wrote {written}")
 
 
 if __name__ == "__main__":
