@@ -7,7 +7,7 @@ Both take random actions; both produce 128 x 128 images in pixel mode. The inter
 twice in the same run: with our pymunk 7 and, in another ephemeral environment, with our env on the
 reference's pymunk 6.8.0 (only the engine differs).
 
-    uv run python benchmarks/bench_tetris_env.py          # appends to docs/benchmarks.md
+    uv run python benchmarks/bench_tetris_env.py          # records the run (benchmarks/report.py)
     uv run python benchmarks/bench_tetris_env.py --quick  # fewer steps, prints only
     uv run python benchmarks/bench_tetris_env.py --quick --episodes 50  # the rate as in the full run
 """
