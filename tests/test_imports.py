@@ -12,13 +12,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ROOT / "packages"
 
-# Cycles that the `envs` helper's branch removes (issue 16); the lead empties this list after merging it.
-# Every other cycle fails the test, and so does a listed one that no longer exists.
-KNOWN_CYCLES = [
-    {"hecrl_envs.tetris.env", "hecrl_envs.tetris.collector"},
-    {"hecrl_agents.encoders.dlp", "hecrl_agents.encoders.dlp_render"},
-    {"hecrl_agents.encoders.vqvae", "hecrl_agents.encoders.perceptual"},
-]
+# Cycles tolerated for now (none): any other cycle fails the test, and so does a listed one that is gone.
+KNOWN_CYCLES: list[set[str]] = []
 PARSERS = ("argparse", "tyro")  # what only a package's cli/ layer may import
 
 
