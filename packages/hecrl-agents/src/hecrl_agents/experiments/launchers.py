@@ -206,6 +206,10 @@ class RayLauncher:
     """One Ray task per job, ``num_cpus = threads`` each."""
 
     def __init__(self, jobs: int, threads: int, config: RayConfig):
+        if config.address is None:
+            # A local cluster's workers run this interpreter; Ray's `uv run` hook would instead start
+            # each worker with `uv run` in a copy of the working directory (slow, and it fails here).
+            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
         self.ray = _require("ray", "ray")
         self.jobs, self.threads, self.config = jobs, threads, config
 

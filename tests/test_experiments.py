@@ -1,0 +1,201 @@
+"""Experiment files: every file in experiments/ loads and resolves; schema errors; statistics; notes."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hecrl_agents.config import build_config
+from hecrl_agents.experiments import ExperimentError, load_experiment, plan_runs
+from hecrl_agents.experiments.index import read_notes, write_index
+from hecrl_agents.experiments.paper import PaperResults
+from hecrl_agents.experiments.resolve import fingerprint, recipe_dir
+from hecrl_agents.experiments.stats import Aggregate, stratified_bootstrap, updates_to_threshold
+from hecrl_agents.experiments.summary import group_results
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENTS = sorted((ROOT / "experiments").rglob("*.toml"))
+
+TINY = """
+title = "tiny"
+env = "HECRL/PPP-Cube-1-v0"
+modality = "state"
+seeds = [0, 1]
+updates = 20
+
+[datasets.d]
+episodes = 3
+episode_length = 50
+
+[evaluation]
+every = 10
+episodes = 1
+
+[methods.gciql]
+preset = "smoke/gciql"
+"""
+
+
+def write(tmp_path, text, name="exp.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_there_are_experiment_files():
+    names = {p.relative_to(ROOT / "experiments").as_posix() for p in EXPERIMENTS}
+    assert "quickstart.toml" in names
+    assert {"cpu/ppp-cube-1-state.toml", "cpu/factoredness-ppp-cube-3-state.toml"} <= names
+    assert len([n for n in names if n.startswith("paper/")]) == 5
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS, ids=lambda p: p.relative_to(ROOT / "experiments").as_posix())
+def test_every_experiment_file_resolves_to_configs_the_cli_accepts(path):
+    experiment = load_experiment(path)
+    runs = plan_runs(experiment, runs_dir="RUNS", datasets_dir="DATA")
+    assert runs and len(runs) == len(experiment.seeds) * len({r.method for r in runs})
+    for run in runs:
+        assert run.config.dataset.startswith("DATA/") and Path(run.config.out) == run.run_dir
+        assert run.config.eval_every == experiment.evaluation.every
+        # what hecrl-train would build from the same keys: the same config
+        flat = {k: v for k, v in _flatten(dataclasses.asdict(run.config)).items()}
+        assert build_config(base=flat) == run.config
+
+
+def _flatten(mapping, prefix=""):
+    out = {}
+    for key, value in mapping.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def test_paper_experiments_cover_every_row_of_the_paper():
+    paper = PaperResults.read(ROOT / "experiments" / "paper" / "results.csv")
+    covered = set()
+    for path in (ROOT / "experiments" / "paper").glob("*.toml"):
+        experiment = load_experiment(path)
+        for method in experiment.methods.values():
+            for table, name in method.paper.items():
+                if table == "generalisation":
+                    covered |= {(table, t.paper_row, name) for t in experiment.evaluation.targets}
+                else:
+                    covered.add((table, experiment.paper.row, name))
+    assert set(paper.numbers) - covered == set()
+
+
+def test_paper_csv_is_the_papers():
+    shared = ROOT.parent / "shared" / "paper" / "results.csv"
+    if not shared.is_file():
+        pytest.skip("../shared is not beside this checkout")
+    assert (ROOT / "experiments" / "paper" / "results.csv").read_text() == shared.read_text()
+
+
+P = 'preset = "smoke/gciql"'
+SCHEMA_ERRORS = [
+    (("updates = 20", "updates = 20\nupdate = 3"), r"unknown key 'update'; did you mean 'updates'"),
+    ((P, 'preset = "smoke/gciq"'), r"\[methods.gciql\]: unknown preset 'smoke/gciq'"),
+    ((P, P + '\noverrides = { "iql.alpah" = 1 }'), r"did you mean 'iql.alpha'"),
+    (("episodes = 3", 'episodes = "many"'), r"datasets.d\].episodes = 'many': expected int"),
+    (("every = 10", "every = 0"), r"every and episodes must be >= 1"),
+    (('modality = "state"', 'modality = "sound"'), r"modality = 'sound'"),
+    (('env = "HECRL/PPP-Cube-1-v0"', 'env = "HECRL/PPP-Kube-1-v0"'), r"\[datasets.d\]: env:"),
+    ((P, P + '\nextras = ["factoredness"]'), r"factoredness_pairs is 0"),
+    ((P, P + '\ndataset = "e"'), r"dataset = 'e': recipes are d"),
+    (
+        ("[methods.gciql]", '[methods.x]\nfrom = "gciql"\nvariant = "ec-iql"\n[methods.gciql]'),
+        r"need an EC-SGIQL",
+    ),
+    (("seeds = [0, 1]", "seeds = [0, 0]"), r"seeds = \[0, 0\]: expected distinct"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), SCHEMA_ERRORS)
+def test_schema_errors_name_the_file_table_and_fix(tmp_path, change, message):
+    path = write(tmp_path, TINY.replace(*change))
+    with pytest.raises(ExperimentError, match=message) as error:
+        load_experiment(path)
+    assert str(path) in str(error.value)
+
+
+def test_image_methods_need_an_encoded_recipe_of_the_right_kind(tmp_path):
+    pixels = TINY.replace('modality = "state"', 'modality = "image"').replace(
+        "[evaluation]", '[datasets.dlp]\nsource = "d"\nencoder = { preset = "smoke/dlp" }\n\n[evaluation]'
+    )
+    with pytest.raises(ExperimentError, match=r"holds pixels: train on an encoded recipe"):
+        load_experiment(
+            write(tmp_path, pixels.replace('preset = "smoke/gciql"', 'preset = "smoke/gciql"\ndataset = "d"'))
+        )
+    with pytest.raises(ExperimentError, match=r"agent gciql trains on vqvae latents; recipe 'dlp' makes dlp"):
+        load_experiment(
+            write(
+                tmp_path, pixels.replace('preset = "smoke/gciql"', 'preset = "smoke/gciql"\ndataset = "dlp"')
+            )
+        )
+    bad_key = pixels.replace(
+        'encoder = { preset = "smoke/dlp" }', 'encoder = { preset = "smoke/dlp", stepz = 3 }'
+    )
+    with pytest.raises(ExperimentError, match=r"datasets.dlp.encoder\]: unknown config key 'stepz'"):
+        load_experiment(write(tmp_path, bad_key))
+
+
+def test_recipes_are_shared_by_content_and_fingerprints_follow_settings(tmp_path):
+    one = load_experiment(write(tmp_path, TINY, "one.toml"))
+    two = load_experiment(write(tmp_path, TINY.replace('title = "tiny"', 'title = "other"'), "two.toml"))
+    three = load_experiment(write(tmp_path, TINY.replace("episodes = 3", "episodes = 4"), "three.toml"))
+    assert recipe_dir(one, "d", "D") == recipe_dir(two, "d", "D") != recipe_dir(three, "d", "D")
+    run_one, run_two = (
+        plan_runs(one)[0],
+        plan_runs(
+            load_experiment(write(tmp_path, TINY.replace("updates = 20", "updates = 30"), "four.toml"))
+        )[0],
+    )
+    assert fingerprint(one, run_one) == fingerprint(two, plan_runs(two)[0])
+    assert fingerprint(one, run_one) != fingerprint(one, run_two)
+
+
+def test_stratified_bootstrap_resamples_within_tasks():
+    # one task: the percentile bootstrap of the mean lies within the data and around the mean
+    low, high = stratified_bootstrap([[0.1, 0.5, 0.9]])
+    assert 0.1 <= low < 0.5 < high <= 0.9
+    # two tasks with no spread inside each: a stratified resample never mixes them, so no interval
+    assert stratified_bootstrap([[0.2, 0.2, 0.2], [0.8, 0.8]]) == pytest.approx((0.5, 0.5))
+    # it agrees with a direct computation of the same resampling
+    rng = np.random.default_rng(0)
+    data = np.array([0.0, 0.25, 1.0, 0.5])
+    draws = [data[rng.integers(0, 4, 4)].mean() for _ in range(2000)]
+    assert stratified_bootstrap([data]) == pytest.approx(tuple(np.percentile(draws, [2.5, 97.5])))
+    cell = Aggregate.of([0.0, 1.0])
+    assert (cell.mean, cell.std, cell.n) == (0.5, 0.5, 2) and cell.text().startswith("0.5 ± 0.5 [")
+
+
+def test_updates_to_threshold():
+    curves = [{1000: 0.0, 2000: 0.4, 3000: 0.8}, {1000: 0.2, 2000: 0.7, 3000: 0.9}]
+    result = updates_to_threshold(curves, 0.5)
+    assert result.updates == 2000 and result.low == 2000 and result.high == 3000
+    assert result.peak == pytest.approx(0.85) and result.peak_updates == 3000
+    never = updates_to_threshold([{10: 0.0, 20: 0.1}], 0.5)
+    assert never.updates is None and never.text() == "not reached by 20 (peak 10% at 20)"
+
+
+def test_index_keeps_hand_written_notes(tmp_path):
+    result = {
+        "experiment": "x", "method": "m", "label": "M", "seed": 0, "env_id": "HECRL/PPP-Cube-1-v0",
+        "modality": "state", "metric": "success", "paper_row": None, "paper": {}, "created": "t",
+        "final": {"success": 0.5, "step": 10}, "evaluations": [{"step": 10, "success": 0.5}],
+        "budget": {"transitions": 10, "updates": 10, "eval_episodes": 1, "eval_every": 10, "wall_seconds": 6},
+        "machine": {"nproc": 2, "cpu": "cpu", "torch": "2", "torch_threads": 1},
+    }  # fmt: skip
+    summaries = group_results([result], experiments_dir=None)
+    index = tmp_path / "results.md"
+    write_index(summaries, PaperResults.empty(), index, tmp_path / "pages", 0.5)
+    text = index.read_text()
+    assert "<!-- notes:summary -->" in text and "<!-- notes:x -->" in text and "50.0 ± 0.0" in text
+    index.write_text(text.replace("_No notes yet.", "GCIQL learns here.\n_No notes yet.", 1))
+    write_index(summaries, PaperResults.empty(), index, tmp_path / "pages", 0.5)
+    assert read_notes(index)["summary"].startswith("GCIQL learns here.")
+    assert json.dumps(read_notes(index)).count("GCIQL learns here.") == 1

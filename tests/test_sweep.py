@@ -1,0 +1,261 @@
+"""hecrl-sweep and hecrl-report end to end on a tiny experiment: local processes, submitit, Ray."""
+
+import csv
+import importlib.util
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hecrl_agents.experiments import datasets as datasets_module
+from hecrl_agents.experiments import load_experiment
+from hecrl_agents.experiments.datasets import ensure_dataset
+from hecrl_agents.experiments.jobs import JobSpec, run_job
+from hecrl_agents.experiments.report import ReportConfig, write_report
+from hecrl_agents.experiments.stats import stratified_bootstrap
+from hecrl_agents.experiments.sweep import SweepConfig, run_sweep
+
+SMALL = '{ "iql.hidden_dim" = 32, "iql.num_layers" = 2, batch_size = 32, log_every = 5 }'
+TINY = f"""
+title = "Tiny sweep"
+env = "HECRL/PPP-Cube-1-v0"
+modality = "state"
+seeds = [0, 1]
+updates = UPDATES
+
+[datasets.tiny]
+episodes = 3
+episode_length = 50
+val_fraction = 0.0
+
+[evaluation]
+every = 10
+episodes = 1
+max_steps = 5
+videos = 1
+
+[methods.gciql]
+label = "GCIQL"
+preset = "smoke/gciql"
+overrides = {SMALL}
+"""
+EC_SMALL = (
+    '{ batch_size = 32, log_every = 5, subgoal_steps = 5, "eit.embed_dim" = 32, "eit.heads" = 4, '
+    '"eit.hidden_dim" = 64, "sgiql.diffuser.layers" = 2, "sgiql.diffuser.embed_dim" = 32, '
+    '"sgiql.diffuser.heads" = 4, "sgiql.diffuser.hidden_dim" = 64, "sgiql.num_samples" = 4, '
+    '"sgiql.subgoal_interval" = 2 }'
+)
+
+
+@pytest.fixture(scope="module")
+def shared_data(tmp_path_factory):
+    """One datasets folder for every sweep of this module (recipes are shared by content), its tiny
+    recipe collected here, in this process, so the sweeps start no data job."""
+    folder = tmp_path_factory.mktemp("sweep-data")
+    ensure_dataset(load_experiment(tiny(tmp_path_factory.mktemp("recipe"))), "tiny", folder)
+    return folder
+
+
+def tiny(tmp_path, updates=20, extra=""):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY.replace("UPDATES", str(updates)) + extra)
+    return path
+
+
+def sweep(path, tmp_path, data, **flags):
+    config = SweepConfig(
+        experiment=str(path),
+        runs_dir=str(tmp_path / "runs"),
+        datasets_dir=str(data),
+        results_dir=str(tmp_path / "results"),
+        pages_dir=str(tmp_path / "pages"),
+        threads=1,
+        **flags,
+    )
+    return run_sweep(config)
+
+
+def read_csv(path):
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def check_results(tmp_path, seeds=(0, 1), updates=20):
+    results = {}
+    for seed in seeds:
+        result = json.loads((tmp_path / "results/tiny/gciql" / f"seed_{seed}.json").read_text())
+        assert result["done"] and result["seed"] == seed and result["machine"]["torch_threads"] == 1
+        assert [e["step"] for e in result["evaluations"]] == list(range(10, updates + 1, 10))
+        budget = result["budget"]
+        assert (budget["transitions"], budget["updates"], budget["eval_episodes"]) == (150, updates, 1)
+        assert budget["wall_seconds"] > 0 and result["machine"]["cpu"] and result["machine"]["torch"]
+        curve = read_csv(tmp_path / "results/tiny/gciql" / f"seed_{seed}.csv")
+        assert [int(r["step"]) for r in curve] == [e["step"] for e in result["evaluations"]]
+        results[seed] = result
+    return results
+
+
+def test_local_sweep_end_to_end_skips_finished_runs_and_reports(tmp_path, shared_data):
+    outcome = sweep(tiny(tmp_path), tmp_path, shared_data, jobs=2, report=True)
+    assert not outcome.failed, [o.error for o in outcome.failed]
+    assert [o.job for o in outcome.outcomes] == ["gciql-seed_0", "gciql-seed_1"]  # the data existed
+    results = check_results(tmp_path)
+
+    # the aggregated table matches the per-seed files
+    final = {r["metric"]: r for r in read_csv(tmp_path / "pages/tiny/final.csv")}
+    for metric in ("success", "success_fraction"):
+        values = [100 * results[s]["final"][metric] for s in (0, 1)]
+        row = final[metric]
+        assert float(row["mean"]) == pytest.approx(np.mean(values), abs=1e-4)
+        assert float(row["std"]) == pytest.approx(np.std(values), abs=1e-4)
+        low, high = stratified_bootstrap([values])
+        assert (float(row["ci_low"]), float(row["ci_high"])) == pytest.approx((low, high), abs=1e-4)
+        assert (int(row["seeds"]), int(row["updates"]), int(row["transitions"])) == (2, 20, 150)
+    curve = read_csv(tmp_path / "pages/tiny/curve.csv")
+    assert [int(r["updates"]) for r in curve] == [10, 20]
+    for row, step in zip(curve, (10, 20), strict=True):
+        values = [100 * e["success"] for s in (0, 1) for e in results[s]["evaluations"] if e["step"] == step]
+        assert float(row["mean"]) == pytest.approx(np.mean(values), abs=1e-4)
+    data = (tmp_path / "pages/tiny/curve.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    page = (tmp_path / "pages/tiny.md").read_text()
+    assert "| ours: success (%) |" in page and "![success (%) against updates](tiny/curve.png)" in page
+    assert "episode_000.mp4" in page and "updates to 50%" in page
+
+    # a finished run is never redone; a sweep stopped before its second job finished redoes only that one
+    created = results[0]["created"]
+    again = sweep(tiny(tmp_path), tmp_path, shared_data)
+    assert again.outcomes == [] and sorted(again.skipped) == ["gciql-seed_0", "gciql-seed_1"]
+    (tmp_path / "results/tiny/gciql/seed_1.json").unlink()
+    restarted = sweep(tiny(tmp_path), tmp_path, shared_data)
+    assert [o.job for o in restarted.outcomes] == ["gciql-seed_1"] and restarted.skipped == ["gciql-seed_0"]
+    assert json.loads((tmp_path / "results/tiny/gciql/seed_0.json").read_text())["created"] == created
+    check_results(tmp_path)
+
+
+def job(tmp_path, path, data, method="gciql", seed=0):
+    return JobSpec(
+        kind="run", experiment=str(path), threads=1, runs_dir=str(tmp_path / "runs"), datasets_dir=str(data),
+        results_dir=str(tmp_path / "results"), method=method, seed=seed,
+    )  # fmt: skip
+
+
+def test_an_interrupted_run_resumes_and_keeps_its_clock(tmp_path, shared_data):
+    run_job(job(tmp_path, tiny(tmp_path, updates=10), shared_data))  # stopped after 10 updates
+    first = json.loads((tmp_path / "results/tiny/gciql/seed_0.json").read_text())
+    run_job(job(tmp_path, tiny(tmp_path, updates=20), shared_data))
+    second = check_results(tmp_path, seeds=(0,))[0]
+    assert second["evaluations"][0] == first["evaluations"][0]  # not recomputed: resumed from latest.pt
+    assert second["evaluations"][1]["wall_seconds"] > first["evaluations"][0]["wall_seconds"]
+    assert second["fingerprint"] != first["fingerprint"]
+
+
+def test_submitit_local_executor(tmp_path, shared_data):
+    pytest.importorskip("submitit", reason="submitit is not installed (pip install 'hecrl-agents[slurm]')")
+    from hecrl_agents.experiments.launchers import SlurmConfig
+
+    outcome = sweep(
+        tiny(tmp_path), tmp_path, shared_data, launcher="slurm", jobs=2, slurm=SlurmConfig(cluster="local")
+    )
+    assert not outcome.failed, [o.error for o in outcome.failed]
+    check_results(tmp_path)
+    assert list((tmp_path / "runs/tiny/jobs/submitit").rglob("*_result.pkl"))
+
+
+def test_ray_local_cluster(tmp_path, shared_data):
+    # not importorskip: the launcher must set its environment before ray is first imported
+    if importlib.util.find_spec("ray") is None:
+        pytest.skip("ray is not installed (pip install 'hecrl-agents[ray]')")
+    outcome = sweep(tiny(tmp_path), tmp_path, shared_data, launcher="ray", jobs=2)
+    assert not outcome.failed, [o.error for o in outcome.failed]
+    check_results(tmp_path)
+
+
+def test_variants_factoredness_and_generalisation_in_process(tmp_path, shared_data):
+    extra = f"""
+[methods.ec-sgiql]
+label = "EC-SGIQL"
+preset = "smoke/ec-sgiql"
+extras = ["factoredness", "generalisation"]
+overrides = {EC_SMALL}
+
+[methods.ec-iql]
+label = "EC-IQL"
+from = "ec-sgiql"
+variant = "ec-iql"
+extras = ["generalisation"]
+"""
+    path = tiny(tmp_path, updates=10, extra=extra)
+    text = path.read_text().replace("videos = 1", "videos = 1\nfactoredness_pairs = 3\n" + (
+        'targets = [{ env = "HECRL/PPP-Cube-2-v0", objects = 2, max_steps = 4, num_subgoals = 2 }]'
+    ))  # fmt: skip
+    path.write_text(text)
+    experiment = load_experiment(path)
+    spec = job(tmp_path, path, shared_data, method="ec-sgiql")
+    written = run_job(spec)["results"]
+    assert [p.split("/")[-2] for p in written] == ["ec-sgiql", "ec-iql"]
+    sgiql = json.loads((tmp_path / "results/tiny/ec-sgiql/seed_0.json").read_text())
+    iql = json.loads((tmp_path / "results/tiny/ec-iql/seed_0.json").read_text())
+    assert iql["variant"] == "ec-iql" and len(iql["evaluations"]) == 1 and iql["evaluations"][0]["step"] == 10
+    factored = sgiql["factoredness"]
+    assert (
+        factored["pairs"] == 3 and sum(factored["histogram"]) == 3 and 0 <= factored["modified_entities"] <= 1
+    )
+    assert [row["objects"] for row in sgiql["generalisation"]] == [2] and sgiql["generalisation"][0][
+        "num_subgoals"
+    ] == 2
+    assert "factoredness" not in iql and iql["generalisation"][0]["env_id"].endswith("PPP-Cube-2-v0")
+    # extras are cached: a second job on the finished run recomputes nothing
+    cached = (tmp_path / "runs/tiny/ec-sgiql/seed_0/extras/ec-sgiql/factoredness.json").stat().st_mtime
+    run_job(spec)
+    assert (
+        tmp_path / "runs/tiny/ec-sgiql/seed_0/extras/ec-sgiql/factoredness.json"
+    ).stat().st_mtime == cached
+    written = write_report(ReportConfig(paths=[str(tmp_path / "results")], pages_dir=str(tmp_path / "pages")))
+    page = (tmp_path / "pages/tiny.md").read_text()
+    assert "## Factoredness" in page and "## Generalisation over object counts" in page
+    for figure in ("factoredness.png", "generalisation.png"):
+        assert (tmp_path / "pages/tiny" / figure).read_bytes()[:4] == b"\x89PNG"
+    assert experiment.methods["ec-iql"].from_method == "ec-sgiql"
+
+
+def test_two_jobs_wanting_one_recipe_collect_it_once(tmp_path, monkeypatch):
+    experiment = load_experiment(tiny(tmp_path))
+    calls = []
+
+    def slow_collect(experiment, recipe, root, threads):
+        calls.append(threading.get_ident())
+        time.sleep(0.5)
+        root.mkdir(parents=True, exist_ok=True)
+        return {"transitions": {"train": 150}}
+
+    monkeypatch.setattr(datasets_module, "_collect", slow_collect)
+    roots = []
+    workers = [
+        threading.Thread(target=lambda: roots.append(ensure_dataset(experiment, "tiny", tmp_path)))
+        for _ in range(2)
+    ]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+    assert len(calls) == 1 and len(set(roots)) == 1 and (roots[0] / "recipe.json").is_file()
+
+
+def test_cli_errors_and_print_config(tmp_path, capsys):
+    from hecrl_agents.cli import report, sweep
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY.replace("UPDATES", "20").replace('preset = "smoke/gciql"', 'preset = "smoke/gciq"'))
+    with pytest.raises(SystemExit) as exit_code:
+        sweep.main([str(bad)])
+    assert exit_code.value.code == 2
+    assert "unknown preset 'smoke/gciq'; did you mean 'smoke/gciql'" in capsys.readouterr().err
+    sweep.main([str(tiny(tmp_path)), "--print-config", "--seeds", "3", "--runs-dir", str(tmp_path / "runs")])
+    shown = capsys.readouterr().out
+    assert '"seed": 3' in shown and '"eval_every": 10' in shown and not (tmp_path / "runs").exists()
+    with pytest.raises(SystemExit) as exit_code:
+        report.main([str(tmp_path / "nothing")])
+    assert exit_code.value.code == 2 and "not a result JSON" in capsys.readouterr().err
