@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hecrl_agents.experiments import datasets as datasets_module
-from hecrl_agents.experiments import load_experiment
+from hecrl_agents.experiments import ExperimentError, load_experiment
 from hecrl_agents.experiments.datasets import ensure_dataset
 from hecrl_agents.experiments.jobs import JobSpec, run_job
 from hecrl_agents.experiments.report import ReportConfig, write_report
@@ -150,6 +150,11 @@ def test_an_interrupted_run_resumes_and_keeps_its_clock(tmp_path, shared_data):
     assert second["evaluations"][0] == first["evaluations"][0]  # not recomputed: resumed from latest.pt
     assert second["evaluations"][1]["wall_seconds"] > first["evaluations"][0]["wall_seconds"]
     assert second["fingerprint"] != first["fingerprint"]
+    # more evaluation episodes would make the curve mix two protocols: refused, with the way out
+    more_episodes = tiny(tmp_path, updates=30)
+    more_episodes.write_text(more_episodes.read_text().replace("episodes = 1\n", "episodes = 2\n"))
+    with pytest.raises(ExperimentError, match=r"eval.episodes 1 -> 2\); its curve would mix them"):
+        run_job(job(tmp_path, more_episodes, shared_data))
 
 
 def test_submitit_local_executor(tmp_path, shared_data):
@@ -186,6 +191,12 @@ label = "EC-IQL"
 from = "ec-sgiql"
 variant = "ec-iql"
 extras = ["generalisation"]
+
+[methods.hiql]
+label = "HIQL"
+preset = "smoke/gciql"
+extras = ["factoredness"]
+overrides = {SMALL.replace("{ ", '{ agent = "hiql", subgoal_steps = 5, ')}
 """
     path = tiny(tmp_path, updates=10, extra=extra)
     text = path.read_text().replace("videos = 1", "videos = 1\nfactoredness_pairs = 3\n" + (
@@ -219,6 +230,10 @@ extras = ["generalisation"]
     for figure in ("factoredness.png", "generalisation.png"):
         assert (tmp_path / "pages/tiny" / figure).read_bytes()[:4] == b"\x89PNG"
     assert experiment.methods["ec-iql"].from_method == "ec-sgiql"
+    # flat AWR subgoals (HIQL's goal actor) are measured the same way
+    run_job(job(tmp_path, path, shared_data, method="hiql"))
+    hiql = json.loads((tmp_path / "results/tiny/hiql/seed_0.json").read_text())
+    assert hiql["factoredness"]["pairs"] == 3 and sum(hiql["factoredness"]["histogram"]) == 3
 
 
 def test_two_jobs_wanting_one_recipe_collect_it_once(tmp_path, monkeypatch):

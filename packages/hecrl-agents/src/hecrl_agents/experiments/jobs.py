@@ -46,6 +46,8 @@ class JobSpec:
     """kind=run: the trained method."""
     seed: int | None = None
     """kind=run: the seed."""
+    cwd: str | None = None
+    """Folder the relative paths above are relative to (the sweep's); the job starts there."""
 
     @property
     def name(self) -> str:
@@ -74,6 +76,8 @@ def configure_threads(threads: int) -> None:
 def run_job(spec: JobSpec) -> dict:
     """Run one job in this process; returns a short outcome (also what launchers report)."""
     configure_threads(spec.threads)
+    if spec.cwd:  # Ray workers and cluster jobs may start elsewhere
+        os.chdir(spec.cwd)
     experiment = resolve.load_experiment(spec.experiment)
     started = time.perf_counter()
     if spec.kind == "data":
@@ -131,6 +135,7 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
     from hecrl_agents.experiments.datasets import ensure_dataset
 
     root = ensure_dataset(experiment, run.recipe, spec.datasets_dir, spec.threads, spec.device)
+    check_protocol(run)
     trainer = _timed_trainer(run.config)
     trainer.run()
     history = [dict(h) for h in trainer.history]
@@ -180,7 +185,8 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
         }
         extras = run_extras(experiment, run, name, checkpoint, spec.device)
         if method.from_method:  # one evaluation of the trained run's checkpoint, with the variant
-            final = {**extras.pop("final"), "step": history[-1]["step"] if history else run.config.steps}
+            final = extras.pop("final")
+            final["step"] = final.get("checkpoint_step", run.config.steps)
             result["evaluations"] = [final]
             result["budget"]["variant_eval_seconds"] = final.get("eval_seconds")
             result["videos"] = _videos(run.run_dir, run.run_dir / "extras" / name / "eval")
@@ -196,6 +202,28 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "result.json").write_text(json.dumps(result, indent=2, default=float))
     return written
+
+
+# evaluation settings that change what an evaluation measures (videos and eval_every do not)
+PROTOCOL_KEYS = ("episodes", "max_steps", "seed", "env_id")
+
+
+def check_protocol(run: resolve.Run) -> None:
+    """Refuse to extend a run whose earlier evaluations used another protocol (the curve would mix them)."""
+    saved = run.run_dir / "config.json"
+    if not saved.is_file() or not (run.run_dir / "checkpoints" / "latest.pt").is_file():
+        return
+    before = json.loads(saved.read_text()).get("eval", {})
+    now = dataclasses.asdict(run.config.eval)
+    changed = [k for k in PROTOCOL_KEYS if before.get(k) != now[k]]
+    if changed:
+        from hecrl_agents.experiments.schema import ExperimentError
+
+        detail = ", ".join(f"eval.{k} {before.get(k)!r} -> {now[k]!r}" for k in changed)
+        raise ExperimentError(
+            f"{run.run_dir} holds evaluations made with another protocol ({detail}); its curve would mix "
+            "them: move that run directory away (or give the method another name) to start afresh"
+        )
 
 
 def _checkpoint_name(experiment) -> str:
@@ -269,7 +297,7 @@ def _variant_eval(method, checkpoint: Path, folder: Path, device: str) -> dict:
 
     agent, saved = _load(method, checkpoint, device)
     with torch.no_grad():
-        return evaluate(
+        metrics = evaluate(
             agent,
             saved["env_id"],
             saved["env_kwargs"],
@@ -277,6 +305,7 @@ def _variant_eval(method, checkpoint: Path, folder: Path, device: str) -> dict:
             folder / "eval",
             encoder=saved.get("encoder"),
         )
+    return {**metrics, "checkpoint_step": saved["step"]}
 
 
 def _factoredness(method, checkpoint: Path, pairs: int, device: str) -> dict:
@@ -286,7 +315,8 @@ def _factoredness(method, checkpoint: Path, pairs: int, device: str) -> dict:
 
     agent, saved = _load(method, checkpoint, device)
     with torch.no_grad():
-        return factoredness(agent, saved["env_id"], saved["env_kwargs"], pairs)
+        result = factoredness(agent, saved["env_id"], saved["env_kwargs"], pairs)
+    return {**result, "checkpoint_step": saved["step"]}
 
 
 def _generalisation(method, checkpoint: Path, targets, folder: Path, device: str) -> list[dict]:
@@ -319,6 +349,7 @@ def _generalisation(method, checkpoint: Path, targets, folder: Path, device: str
                 "max_steps": target.max_steps,
                 "num_subgoals": None if budget is None else budget.num_subgoals,
                 "paper_row": target.paper_row,
+                "checkpoint_step": saved["step"],
             }
         )
     return rows

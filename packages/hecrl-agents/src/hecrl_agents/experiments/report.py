@@ -50,7 +50,7 @@ def write_report(config: ReportConfig) -> list[Path]:
     if not 0.0 < config.threshold <= 1.0:
         raise ValueError(f"--threshold {config.threshold}: expected a success level in (0, 1]")
     paths = find_results(config.paths)
-    if not paths:
+    if not paths and not config.index:
         raise FileNotFoundError(f"no result files in {', '.join(config.paths)} (run hecrl-sweep first)")
     summaries = group_results([read_result(p) for p in paths], config.experiments_dir)
     paper = load_paper(config)

@@ -195,6 +195,7 @@ def run_sweep(config: SweepConfig) -> SweepOutcome:
         datasets_dir=datasets_dir,
         results_dir=config.results_dir,
         device=config.device,
+        cwd=os.getcwd(),
     )
     recipes = list(dict.fromkeys(r.recipe for r in pending))
     data_specs = [
