@@ -66,25 +66,22 @@ def _budget_table(summaries: list[ExperimentSummary]) -> str:
         for method in summary.methods:
             b = method.budget()
             updates = f"{b['updates']:,}" + (f" ({b['variant_of']}'s)" if b["variant_of"] else "")
+            rate = f"{b['updates_per_second']:.1f}" if b["updates_per_second"] else "-"
+            paper = f"{b['paper_updates']:,}: {minutes(b['paper_seconds'])}" if b["paper_seconds"] else "-"
             rows.append([
                 summary.name, method.label, b["seeds"], f"{b['transitions']:,}", updates, b["eval_episodes"],
-                minutes(b["wall_seconds"]), "; ".join(b["machines"]),
+                minutes(b["wall_seconds"]), rate, paper, "; ".join(b["machines"]),
             ])  # fmt: skip
     if not rows:
         return "## Budgets\n\nNo results yet.\n"
     header = [
-        "experiment",
-        "method",
-        "seeds",
-        "transitions",
-        "updates",
-        "eval episodes",
-        "wall time per run",
-        "machine",
-    ]
+        "experiment", "method", "seeds", "transitions", "updates", "eval episodes", "wall time per run",
+        "updates/s (training)", "the paper's updates at that rate", "machine",
+    ]  # fmt: skip
     return (
-        "## Budgets\n\nEvery row's budget; wall time is training plus all evaluations, per run.\n\n"
-        + md_table(header, rows)
+        "## Budgets\n\nEvery row's budget; wall time is training plus all evaluations, per run. The last "
+        "columns project the paper's update budget (its preset's steps) at the training rate measured "
+        "here, evaluations not counted.\n\n" + md_table(header, rows)
     )
 
 

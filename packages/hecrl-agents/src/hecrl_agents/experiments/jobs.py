@@ -16,6 +16,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from hecrl_agents.experiments import resolve
 from hecrl_agents.experiments.results import machine, now, write_result
 
@@ -145,6 +147,8 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
         "schema": 1,
         "experiment": experiment.name,
         "title": experiment.title,
+        "experiment_file": str(experiment.path),
+        "method_order": list(experiment.methods),
         "env_id": experiment.env,
         "modality": experiment.modality,
         "metric": experiment.paper.metric,
@@ -160,6 +164,7 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
         },
         "machine": machine(spec.device),
         "run_dir": str(run.run_dir),
+        "training": training_curves(run.run_dir),
     }
     transitions = int(marker.get("transitions", {}).get("train", 0))
     budget = {
@@ -224,6 +229,26 @@ def check_protocol(run: resolve.Run) -> None:
             f"{run.run_dir} holds evaluations made with another protocol ({detail}); its curve would mix "
             "them: move that run directory away (or give the method another name) to start afresh"
         )
+
+
+def training_curves(run_dir: Path, points: int = 50) -> dict[str, list[list[float]]]:
+    """The run's logged training scalars (losses, values, grad norms), at most ``points`` per tag."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    folder = run_dir / "tensorboard"
+    if not folder.is_dir():
+        return {}
+    events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+    events.Reload()
+    curves = {}
+    for tag in events.Tags().get("scalars", []):
+        if not tag.startswith("train/"):
+            continue
+        by_step = {e.step: e.value for e in events.Scalars(tag)}  # a resumed run logs some steps twice
+        steps = sorted(by_step)
+        keep = sorted({steps[round(i)] for i in np.linspace(0, len(steps) - 1, min(points, len(steps)))})
+        curves[tag.removeprefix("train/")] = [[step, float(by_step[step])] for step in keep]
+    return curves
 
 
 def _checkpoint_name(experiment) -> str:

@@ -3,7 +3,8 @@
 - ``curve_plot``: success against updates per method, the mean over seeds with a ± 1 std band and
   each seed as a thin line;
 - ``generalisation_plot``: success against the object count, ± 1 std, the paper's means dashed;
-- ``factoredness_plot``: the share of subgoals that modify 0, 1, 2, ... cubes, per method.
+- ``factoredness_plot``: the share of subgoals that modify 0, 1, 2, ... cubes, per method;
+- ``training_plot``: the logged training scalars (losses, values), one panel each.
 """
 
 from __future__ import annotations
@@ -50,9 +51,34 @@ def curve_plot(series: dict[str, list[dict[int, float]]], path: Path, ylabel: st
             ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
     ax.set_xlabel("gradient updates")
     ax.set_ylabel(ylabel)
+    if "%" in ylabel:
+        ax.set_ylim(-2, 102)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def training_plot(series: dict[str, dict[str, list[dict[int, float]]]], path: Path, title: str) -> Path:
+    """One panel per training scalar (``series``: tag -> label -> per-seed curves), mean over seeds."""
+    plt = _pyplot()
+    columns = min(3, len(series))
+    rows = -(-len(series) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.4 * columns, 2.6 * rows), squeeze=False)
+    labels = list(dict.fromkeys(label for per_tag in series.values() for label in per_tag))
+    for ax, (tag, per_label) in zip(axes.flat, series.items(), strict=False):
+        for label, curves in per_label.items():
+            steps = common_steps(curves)
+            if steps:
+                mean = np.array([[c[s] for s in steps] for c in curves]).mean(axis=0)
+                ax.plot(steps, mean, color=f"C{labels.index(label) % 10}", label=label, linewidth=1)
+        ax.set_title(tag, fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(series) :]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
     return _save(fig, path)
 
 
@@ -84,6 +110,8 @@ def generalisation_plot(
             )
     ax.set_xlabel("objects at evaluation")
     ax.set_ylabel(ylabel)
+    if "%" in ylabel:
+        ax.set_ylim(-2, 102)
     ax.set_xticks(sorted({n for points in series.values() for n in points}))
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)

@@ -23,6 +23,15 @@ def env_row(env_id: str, modality: str) -> str:
     return f"{name} ({modality})"
 
 
+def paper_updates(preset: str | None) -> int | None:
+    """The paper's update budget of a preset (its ``steps``); None for smoke presets and no preset."""
+    from hecrl_agents.config import PRESETS
+
+    if not preset or preset.startswith("smoke/") or preset not in PRESETS:
+        return None
+    return PRESETS[preset].get("steps")
+
+
 def minutes(seconds: float | None) -> str:
     if seconds is None:
         return "-"
@@ -98,11 +107,24 @@ class MethodSummary:
                     rows[int(row["objects"])] = row["paper_row"]
         return rows
 
+    def training(self, tag: str) -> list[dict[int, float]]:
+        """One {updates: value} per seed of a logged training scalar (e.g. actor/bc_mse)."""
+        return [
+            {int(s): v for s, v in r["training"][tag]} for r in self.results if tag in r.get("training", {})
+        ]
+
     def budget(self) -> dict:
         budgets = [r["budget"] for r in self.results]
         walls = [b["wall_seconds"] for b in budgets if b.get("wall_seconds") is not None]
         extra = [b.get("variant_eval_seconds") or 0.0 for b in budgets]
         machines = list(dict.fromkeys(machine_text(r["machine"]) for r in self.results))
+        training = [
+            b["updates"] / (b["wall_seconds"] - (b.get("eval_seconds") or 0.0))
+            for b in budgets
+            if b.get("wall_seconds") and b["wall_seconds"] > (b.get("eval_seconds") or 0.0)
+        ]
+        rate = sum(training) / len(training) if training and not self.variant else None
+        paper = paper_updates(self.results[0].get("config", {}).get("preset"))
         return {
             "seeds": len(self.results),
             "transitions": max(b["transitions"] for b in budgets),
@@ -112,6 +134,9 @@ class MethodSummary:
             "wall_seconds": (sum(walls) + sum(extra)) / len(walls) if walls else None,
             "machines": machines,
             "variant_of": self.results[0].get("trained_method") if self.variant else None,
+            "updates_per_second": rate,
+            "paper_updates": paper,
+            "paper_seconds": paper / rate if paper and rate else None,
         }
 
     def videos(self) -> list[tuple[int, Path]]:
@@ -137,6 +162,10 @@ class ExperimentSummary:
     paper_row: str | None
     methods: list[MethodSummary]
     experiment: Experiment | None = None
+
+    @property
+    def file(self) -> str:
+        return str(self.experiment.path) if self.experiment else f"experiments/{self.name}.toml"
 
     @property
     def row(self) -> str:
@@ -169,8 +198,10 @@ def group_results(
     summaries = []
     for name in sorted(by_experiment):
         items = sorted(by_experiment[name], key=lambda r: r["seed"])
-        experiment = _find_experiment(name, experiments_dir)
-        order = list(experiment.methods) if experiment else []
+        experiment = _find_experiment(name, experiments_dir) or _find_experiment_file(
+            items[0].get("experiment_file")
+        )
+        order = list(experiment.methods) if experiment else items[0].get("method_order", [])
         methods: dict[str, MethodSummary] = {}
         for r in items:
             if r["method"] not in methods:
@@ -197,10 +228,21 @@ def group_results(
     return summaries
 
 
+def _find_experiment_file(path: str | None) -> Experiment | None:
+    """The experiment file a result recorded, if it is still where it was."""
+    if not path or not Path(path).is_file():
+        return None
+    return _read(Path(path))
+
+
 def _find_experiment(name: str, experiments_dir: str | Path | None) -> Experiment | None:
     if experiments_dir is None:
         return None
     path = Path(experiments_dir) / f"{name}.toml"
+    return _read(path) if path.is_file() else None
+
+
+def _read(path: Path) -> Experiment | None:
     if not path.is_file():
         return None
     try:
