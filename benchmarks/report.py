@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from hecrl_agents.experiments.results import cpu_model  # one CPU description for benchmarks and results
+
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "benchmarks.md"
 DOC_HEADER = (
@@ -18,15 +20,6 @@ DOC_HEADER = (
     "Results are appended by the scripts in `benchmarks/`; timings are compared as ratios of quantities "
     "measured in the same run.\n"
 )
-
-
-def cpu_model() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def machine_info(packages: tuple[str, ...] = ()) -> dict[str, str]:

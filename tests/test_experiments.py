@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hecrl_agents.config import _flatten as flatten_keys
 from hecrl_agents.config import build_config
 from hecrl_agents.experiments import ExperimentError, load_experiment, plan_runs
 from hecrl_agents.experiments.index import read_notes, write_index
@@ -60,18 +61,8 @@ def test_every_experiment_file_resolves_to_configs_the_cli_accepts(path):
         assert run.config.dataset.startswith("DATA/") and Path(run.config.out) == run.run_dir
         assert run.config.eval_every == experiment.evaluation.every
         # what hecrl-train would build from the same keys: the same config
-        flat = {k: v for k, v in _flatten(dataclasses.asdict(run.config)).items()}
+        flat = flatten_keys(dataclasses.asdict(run.config))
         assert build_config(base=flat) == run.config
-
-
-def _flatten(mapping, prefix=""):
-    out = {}
-    for key, value in mapping.items():
-        if isinstance(value, dict):
-            out.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            out[prefix + key] = value
-    return out
 
 
 def test_paper_experiments_cover_every_row_of_the_paper():

@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from hecrl_agents.experiments import datasets as datasets_module
 from hecrl_agents.experiments import ExperimentError, load_experiment
+from hecrl_agents.experiments import datasets as datasets_module
 from hecrl_agents.experiments.datasets import ensure_dataset
 from hecrl_agents.experiments.jobs import JobSpec, run_job
 from hecrl_agents.experiments.report import ReportConfig, write_report

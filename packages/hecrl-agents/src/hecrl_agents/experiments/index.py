@@ -11,10 +11,18 @@ import os
 import re
 from pathlib import Path
 
-from hecrl_agents.experiments.pages import METRIC_NAMES, md_table, page_paths, paper_cell
+from hecrl_agents.experiments.pages import (
+    BUDGET_HEADER,
+    BUDGET_NOTE,
+    METRIC_NAMES,
+    budget_row,
+    md_table,
+    page_paths,
+    paper_cell,
+)
 from hecrl_agents.experiments.paper import PaperResults
 from hecrl_agents.experiments.stats import updates_to_threshold
-from hecrl_agents.experiments.summary import ExperimentSummary, minutes
+from hecrl_agents.experiments.summary import ExperimentSummary
 
 NOTES = re.compile(r"<!-- notes:(?P<key>\S+) -->\n(?P<body>.*?)<!-- /notes:(?P=key) -->", re.S)
 EMPTY_NOTE = "_No notes yet. Write here; `hecrl-report` keeps the text between these markers._\n"
@@ -61,27 +69,11 @@ def write_index(
 
 
 def _budget_table(summaries: list[ExperimentSummary]) -> str:
-    rows = []
-    for summary in summaries:
-        for method in summary.methods:
-            b = method.budget()
-            updates = f"{b['updates']:,}" + (f" ({b['variant_of']}'s)" if b["variant_of"] else "")
-            rate = f"{b['updates_per_second']:.1f}" if b["updates_per_second"] else "-"
-            paper = f"{b['paper_updates']:,}: {minutes(b['paper_seconds'])}" if b["paper_seconds"] else "-"
-            rows.append([
-                summary.name, method.label, b["seeds"], f"{b['transitions']:,}", updates, b["eval_episodes"],
-                minutes(b["wall_seconds"]), rate, paper, "; ".join(b["machines"]),
-            ])  # fmt: skip
+    rows = [[summary.name, *budget_row(method)] for summary in summaries for method in summary.methods]
     if not rows:
         return "## Budgets\n\nNo results yet.\n"
-    header = [
-        "experiment", "method", "seeds", "transitions", "updates", "eval episodes", "wall time per run",
-        "updates/s (training)", "the paper's updates at that rate", "machine",
-    ]  # fmt: skip
-    return (
-        "## Budgets\n\nEvery row's budget; wall time is training plus all evaluations, per run. The last "
-        "columns project the paper's update budget (its preset's steps) at the training rate measured "
-        "here, evaluations not counted.\n\n" + md_table(header, rows)
+    return f"## Budgets\n\nEvery row's budget. {BUDGET_NOTE}\n\n" + md_table(
+        ["experiment", *BUDGET_HEADER], rows
     )
 
 

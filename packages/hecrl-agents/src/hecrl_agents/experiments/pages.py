@@ -155,26 +155,31 @@ def _csv_row(summary, method: MethodSummary, key: str, aggregate: Aggregate, num
     ]  # fmt: skip
 
 
-def _budget_section(summary: ExperimentSummary) -> str:
-    rows = []
-    for method in summary.methods:
-        b = method.budget()
-        updates = f"{b['updates']:,}" + (f" (checkpoints of {b['variant_of']})" if b["variant_of"] else "")
-        rate = f"{b['updates_per_second']:.1f}" if b["updates_per_second"] else "-"
-        paper = f"{b['paper_updates']:,}: {minutes(b['paper_seconds'])}" if b["paper_seconds"] else "-"
-        rows.append([
-            method.label, b["seeds"], f"{b['transitions']:,}", updates, f"{b['eval_every']:,}",
-            b["eval_episodes"], minutes(b["wall_seconds"]), rate, paper, "; ".join(b["machines"]),
-        ])  # fmt: skip
-    header = [
-        "method", "seeds", "transitions", "updates", "eval every", "eval episodes", "wall time per run",
-        "updates/s (training)", "the paper's updates at that rate", "machine",
+BUDGET_HEADER = [
+    "method", "seeds", "transitions", "updates", "eval every", "eval episodes", "wall time per run",
+    "updates/s (training)", "the paper's updates at that rate", "machine",
+]  # fmt: skip
+BUDGET_NOTE = (
+    "Wall time: training and every evaluation, mean per run. The last columns project the paper's update "
+    "budget (the preset's steps) at the training rate measured here, evaluations not counted."
+)
+
+
+def budget_row(method: MethodSummary) -> list:
+    """The cells of BUDGET_HEADER for one method."""
+    b = method.budget()
+    updates = f"{b['updates']:,}" + (f" (checkpoints of {b['variant_of']})" if b["variant_of"] else "")
+    rate = f"{b['updates_per_second']:.1f}" if b["updates_per_second"] else "-"
+    paper = f"{b['paper_updates']:,}: {minutes(b['paper_seconds'])}" if b["paper_seconds"] else "-"
+    return [
+        method.label, b["seeds"], f"{b['transitions']:,}", updates, f"{b['eval_every']:,}",
+        b["eval_episodes"], minutes(b["wall_seconds"]), rate, paper, "; ".join(b["machines"]),
     ]  # fmt: skip
-    return (
-        "## Budget\n\nWall time: training and every evaluation, mean per run. The last columns project "
-        "the paper's update budget (the preset's steps) at the measured training rate, evaluations not "
-        "counted.\n\n" + md_table(header, rows)
-    )
+
+
+def _budget_section(summary: ExperimentSummary) -> str:
+    rows = [budget_row(method) for method in summary.methods]
+    return f"## Budget\n\n{BUDGET_NOTE}\n\n" + md_table(BUDGET_HEADER, rows)
 
 
 def _curve_section(summary: ExperimentSummary, assets: Path, link, threshold: float) -> str:

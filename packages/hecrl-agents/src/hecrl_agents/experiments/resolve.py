@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hecrl_agents.config import ENTITY_AGENTS, ConfigError, TrainConfig, build_config, to_dict
+from hecrl_agents.config import _flatten as flatten_keys  # nested tables -> dotted keys, as config files
 from hecrl_agents.experiments.paper import PAPER_TABLES, PaperResults, find_paper_csv
 from hecrl_agents.experiments.schema import (
     CHECKPOINTS,
@@ -99,22 +100,12 @@ def training_dataset(experiment: Experiment, name: str, datasets_dir: str | Path
 def encoder_overrides(recipe: EncodedRecipe) -> list[str]:
     """The recipe's encoder table as hecrl-train encoder ``key=value`` strings."""
     out = []
-    for key, value in _flatten(recipe.encoder).items():
+    for key, value in flatten_keys(recipe.encoder).items():
         if isinstance(value, bool):
             value = str(value).lower()
         elif isinstance(value, list):
             value = ",".join(str(v) for v in value)
         out.append(f"{key}={value}")
-    return out
-
-
-def _flatten(mapping: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in mapping.items():
-        if isinstance(value, dict):
-            out.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            out[prefix + key] = value
     return out
 
 
@@ -159,7 +150,7 @@ def train_config(
     )
     if evaluation.max_steps is not None:
         base["eval.max_steps"] = evaluation.max_steps
-    base.update(_flatten(method.overrides))
+    base.update(flatten_keys(method.overrides))
     try:
         config = build_config(base=base)
         config.sgiql.check()
