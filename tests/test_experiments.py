@@ -160,6 +160,11 @@ def test_stratified_bootstrap_resamples_within_tasks():
     data = np.array([0.0, 0.25, 1.0, 0.5])
     draws = [data[rng.integers(0, 4, 4)].mean() for _ in range(2000)]
     assert stratified_bootstrap([data]) == pytest.approx(tuple(np.percentile(draws, [2.5, 97.5])))
+    # rliable 1.2.0 (get_interval_estimates, 20,000 replicates, mean over runs x tasks) gives
+    # [0.2833, 0.7167] for these scores (3 runs x 2 tasks), computed once in a scratch environment
+    assert stratified_bootstrap([[0.1, 0.5, 0.9], [0.6, 0.7, 0.2]], replicates=20_000) == pytest.approx(
+        (0.2833, 0.7167), abs=0.01
+    )
     cell = Aggregate.of([0.0, 1.0])
     assert (cell.mean, cell.std, cell.n) == (0.5, 0.5, 2) and cell.text().startswith("0.5 ± 0.5 [")
 

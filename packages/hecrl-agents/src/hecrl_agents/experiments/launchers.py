@@ -154,10 +154,9 @@ def _require(module: str, extra: str):
 class SubmititLauncher:
     """Jobs through submitit: a SLURM array, or submitit's local executor with ``cluster="local"``."""
 
-    def __init__(self, jobs: int | None, threads: int, folder: Path, slurm: SlurmConfig, device: str = "cpu"):
+    def __init__(self, jobs: int | None, threads: int, folder: Path, slurm: SlurmConfig):
         self.submitit = _require("submitit", "slurm")
         self.jobs, self.threads, self.folder, self.slurm = jobs, threads, folder, slurm
-        self.device = device
 
     def _executor(self):
         executor = self.submitit.AutoExecutor(folder=str(self.folder / "%j"), cluster=self.slurm.cluster)

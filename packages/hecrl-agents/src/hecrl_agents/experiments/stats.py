@@ -3,9 +3,11 @@ updates a method needs to reach a success threshold.
 
 The interval is rliable's (Agarwal et al., 2021): resample the runs of each task with replacement,
 independently per task (stratified), recompute the aggregate, and take the 2.5 and 97.5 percentiles
-of the replicates. It is written out here rather than imported: rliable pulls in arch, statsmodels,
-pandas and seaborn (11 packages) for this one resampling loop. With one task it is the ordinary
-percentile bootstrap of the mean over seeds; with one seed it collapses to the value itself.
+of the replicates. It is written out here rather than imported: rliable 1.2.0 (an sdist) needs
+arch < 8, whose import fails with the pandas 3 that resolves beside our numpy and scipy pins, and it
+pulls in arch, statsmodels, pandas and seaborn (11 packages) for this one resampling loop; its interval
+on a test case is checked in tests/test_experiments.py. With one task it is the ordinary percentile
+bootstrap of the mean over seeds; with one seed it collapses to the value itself.
 """
 
 from __future__ import annotations

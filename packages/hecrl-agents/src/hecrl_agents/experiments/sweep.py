@@ -157,7 +157,7 @@ def make_launcher(config: SweepConfig, jobs: int | None, threads: int, jobs_dir:
     if config.launcher == "local":
         return LocalLauncher(jobs or 1, jobs_dir)
     if config.launcher == "slurm":
-        return SubmititLauncher(jobs, threads, jobs_dir / "submitit", config.slurm, config.device)
+        return SubmititLauncher(jobs, threads, jobs_dir / "submitit", config.slurm)
     return RayLauncher(jobs or 1, threads, config.ray)
 
 
