@@ -23,6 +23,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from hecrl_agents.experiments.results import cpu_model  # one CPU description for benchmarks and results
+
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "benchmarks.md"
 HISTORY = ROOT / "docs" / "benchmarks-history.md"
@@ -50,15 +52,6 @@ def doc_header(scripts: list[str]) -> str:
 def _anchor(script: str) -> str:
     """The anchor GitHub gives the title "## `script`"."""
     return re.sub(r"[^a-z0-9_ -]", "", script.lower()).replace(" ", "-")
-
-
-def cpu_model() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def machine_info(packages: tuple[str, ...] = ()) -> dict[str, str]:

@@ -11,6 +11,8 @@ import pytest
 
 from hecrl_agents.cli.eval import main as eval_main
 from hecrl_agents.cli.eval import parse_eval
+from hecrl_agents.cli.report import main as report_main
+from hecrl_agents.cli.sweep import main as sweep_main
 from hecrl_agents.cli.train import main as train_main
 from hecrl_agents.cli.train import parse_train
 from hecrl_agents.config import ConfigError, all_keys, build_config, to_dict
@@ -267,6 +269,7 @@ def test_documented_commands_parse(sgiql_checkpoint, capsys):
 
     mains = {"hecrl-train": train_main, "hecrl-eval": eval_main, "hecrl-collect": collect_main}
     mains["hecrl-envs-demo"] = demo_main
+    mains["hecrl-sweep"], mains["hecrl-report"] = sweep_main, report_main
     commands = documented_commands()
     assert {argv[0] for _, argv in commands} >= {"hecrl-train", "hecrl-eval", "hecrl-collect", "hecrl-data"}
     for where, argv in commands:
@@ -285,6 +288,6 @@ def test_documented_commands_parse(sgiql_checkpoint, capsys):
 def test_ci_runs_the_readme_test_command():
     block = re.search(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S).group(1)
     opening = [line.split("#")[0].strip() for line in block.splitlines()]
-    assert len(opening) == 2 and opening[0].startswith("pip install uv && uv run hecrl-collect")
+    assert len(opening) == 2 and opening[0].startswith("pip install uv && uv run hecrl-sweep experiments/quickstart.toml")
     assert opening[1] == "pip install uv && uv run pytest"
     assert opening[1] in (ROOT / ".ci" / "run").read_text().splitlines()

@@ -93,6 +93,17 @@ def only_keys(cls: type[T], keep: Sequence[str]) -> type[T]:
     return dataclasses.dataclass(type(cls.__name__, (cls,), namespace))
 
 
+def positional(cls: type[T], names: Sequence[str], metavars: Sequence[str] = ()) -> type[T]:
+    """A subclass of the dataclass ``cls`` whose fields ``names`` are positional arguments (in that order),
+    so library configs need not carry tyro annotations."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    namespace: dict = {"__annotations__": {}, "__doc__": cls.__doc__}
+    for name, metavar in zip(names, [*metavars, *[None] * len(names)], strict=False):
+        extra = (tyro.conf.arg(metavar=metavar),) if metavar else ()
+        namespace["__annotations__"][name] = Annotated[hints[name], tyro.conf.Positional, *extra]
+    return dataclasses.dataclass(type(cls.__name__, (cls,), namespace))
+
+
 def as_instance(cls: type[T], source) -> T:
     """``source`` (an instance of a base dataclass of ``cls``) as a ``cls`` with the same field values."""
     return cls(**{f.name: getattr(source, f.name) for f in dataclasses.fields(cls)})
