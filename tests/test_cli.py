@@ -288,6 +288,8 @@ def test_documented_commands_parse(sgiql_checkpoint, capsys):
 def test_ci_runs_the_readme_test_command():
     block = re.search(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S).group(1)
     opening = [line.split("#")[0].strip() for line in block.splitlines()]
-    assert len(opening) == 2 and opening[0].startswith("pip install uv && uv run hecrl-sweep experiments/quickstart.toml")
+    assert len(opening) == 2 and opening[0].startswith(
+        "pip install uv && uv run hecrl-sweep experiments/quickstart.toml"
+    )
     assert opening[1] == "pip install uv && uv run pytest"
     assert opening[1] in (ROOT / ".ci" / "run").read_text().splitlines()

@@ -269,7 +269,9 @@ def test_cli_errors_and_print_config(tmp_path, capsys):
     assert exit_code.value.code == 2
     assert "unknown preset 'smoke/gciq'; did you mean 'smoke/gciql'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_code:
-        sweep.main([str(tiny(tmp_path)), "--print-config", "--seeds", "3", "--runs-dir", str(tmp_path / "runs")])
+        sweep.main(
+            [str(tiny(tmp_path)), "--print-config", "--seeds", "3", "--runs-dir", str(tmp_path / "runs")]
+        )
     assert exit_code.value.code == 0
     shown = capsys.readouterr().out
     assert '"seed": 3' in shown and '"eval_every": 10' in shown and not (tmp_path / "runs").exists()

@@ -99,8 +99,8 @@ def positional(cls: type[T], names: Sequence[str], metavars: Sequence[str] = ())
     hints = typing.get_type_hints(cls, include_extras=True)
     namespace: dict = {"__annotations__": {}, "__doc__": cls.__doc__}
     for name, metavar in zip(names, [*metavars, *[None] * len(names)], strict=False):
-        extra = (tyro.conf.arg(metavar=metavar),) if metavar else ()
-        namespace["__annotations__"][name] = Annotated[hints[name], tyro.conf.Positional, *extra]
+        kind = Annotated[hints[name], tyro.conf.Positional]
+        namespace["__annotations__"][name] = Annotated[kind, tyro.conf.arg(metavar=metavar)] if metavar else kind
     return dataclasses.dataclass(type(cls.__name__, (cls,), namespace))
 
 
