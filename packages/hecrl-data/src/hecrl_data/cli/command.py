@@ -100,7 +100,8 @@ def positional(cls: type[T], names: Sequence[str], metavars: Sequence[str] = ())
     namespace: dict = {"__annotations__": {}, "__doc__": cls.__doc__}
     for name, metavar in zip(names, [*metavars, *[None] * len(names)], strict=False):
         kind = Annotated[hints[name], tyro.conf.Positional]
-        namespace["__annotations__"][name] = Annotated[kind, tyro.conf.arg(metavar=metavar)] if metavar else kind
+        named = Annotated[kind, tyro.conf.arg(metavar=metavar)] if metavar else kind
+        namespace["__annotations__"][name] = named
     return dataclasses.dataclass(type(cls.__name__, (cls,), namespace))
 
 
