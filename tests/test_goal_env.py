@@ -104,3 +104,12 @@ def test_stable_baselines3_her_relabels_a_cube_env_without_the_goal_key():
     relabelled = np.array([tuple(g) not in episode_goals for g in desired.astype(np.float64)])
     assert 0.5 < relabelled.mean() < 1.0  # n_sampled_goal=4: 80% of a batch gets a future achieved goal
     assert (rewards[relabelled] == 0.0).any()  # a goal the episode reached is a success
+
+
+def test_importing_the_envs_prints_no_third_party_notice():
+    import subprocess
+    import sys
+
+    code = "import gymnasium as gym, hecrl_envs; gym.make('HECRL/PPP-Cube-1-v0').reset(seed=0)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "Adroit" not in done.stderr, done.stderr

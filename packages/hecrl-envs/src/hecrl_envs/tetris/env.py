@@ -28,8 +28,8 @@ import gymnasium as gym
 import numpy as np
 import pymunk
 from gymnasium import spaces
-from gymnasium_robotics.core import GoalEnv
 
+from hecrl_envs.goal_env import GoalEnv
 from hecrl_envs.tetris.collector import ConstrainedRandomPolicy
 from hecrl_envs.tetris.shapes import NAMES, SHAPES, Shape
 from hecrl_envs.tetris.world import (

@@ -18,8 +18,8 @@ from collections.abc import Callable, Hashable
 import gymnasium as gym
 import mujoco
 import numpy as np
-from gymnasium_robotics.core import GoalEnv
 
+from hecrl_envs.goal_env import GoalEnv
 from hecrl_envs.ur5e.assets import CameraSpec, build_arena, build_ik_model
 from hecrl_envs.ur5e.ik import DampedLeastSquaresIK
 from hecrl_envs.ur5e.rendering import RENDER_QUALITIES, MultiViewRenderer
