@@ -122,10 +122,13 @@ EC_TINY = [
 
 @pytest.mark.parametrize("agent", ["gciql", "hiql", "ec-iql", "ec-sgiql", "ec-diffuser"])
 def test_resume_equals_uninterrupted(dataset, tmp_path, agent):
+    """Also across storages: the uninterrupted run samples from the memmap cache, the interrupted one
+    starts in RAM and resumes memory-mapped (same statistics, same batches)."""
     extra = EC_TINY if agent.startswith("ec-") else ()
-    straight = train(dataset, tmp_path / "a", 6, agent, extra)
-    train(dataset, tmp_path / "b", 3, agent, extra)
-    resumed = train(dataset, tmp_path / "b", 6, agent, extra)
+    straight = train(dataset, tmp_path / "a", 6, agent, [*extra, "data.storage=memmap"])
+    train(dataset, tmp_path / "b", 3, agent, [*extra, "data.storage=ram"])
+    resumed = train(dataset, tmp_path / "b", 6, agent, [*extra, "data.storage=memmap"])
+    assert (straight.sampler.store.storage, resumed.sampler.store.storage) == ("memmap", "memmap")
     assert resumed.step == 6
     for p, q in zip(straight.agent.parameters(), resumed.agent.parameters(), strict=True):
         assert torch.equal(p, q)

@@ -19,6 +19,7 @@ from hecrl_agents.ec_agents import SGIQLConfig
 from hecrl_agents.ec_diffuser import ECDiffuserConfig
 from hecrl_agents.eit import EITConfig
 from hecrl_agents.iql import IQLConfig
+from hecrl_data.storage import STORAGES
 
 AGENTS = ("gciql", "hiql", "ec-iql", "ec-sgiql", "ec-diffuser")
 ENTITY_AGENTS = ("ec-iql", "ec-sgiql", "ec-diffuser")
@@ -38,6 +39,17 @@ class EvalConfig:
     """Episodes recorded as mp4 (the first ones), goal shown beside the observation."""
     env_id: str | None = None
     """Evaluate on another ID (e.g. a generalisation variant); None = the dataset's."""
+
+
+@dataclass
+class DataConfig:
+    """Where the sampler keeps the dataset's arrays; the batches are the same either way."""
+
+    storage: str = "auto"
+    """ram (decompressed into memory), memmap (a flat cache file, built once per dataset and memory-mapped:
+    bounded memory) or auto (memmap when the sampled keys exceed 1 GiB)."""
+    cache_dir: str | None = None
+    """Directory for the memmap cache when the dataset directory is read-only; None = DATASET/memmap-cache."""
 
 
 @dataclass
@@ -78,6 +90,8 @@ class TrainConfig:
     """EC-Diffuser hyperparameters."""
     eval: EvalConfig = field(default_factory=EvalConfig)
     """Evaluation settings."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """Dataset storage while training (RAM or memory-mapped)."""
 
 
 # The paper's hyperparameters per (environment, agent): only what differs from the defaults above.
@@ -333,6 +347,8 @@ def build_config(
         set_key(config, key, value)
     if config.agent not in AGENTS:
         raise ConfigError(f"agent={config.agent!r} is not one of {AGENTS}")
+    if config.data.storage not in STORAGES:
+        raise ConfigError(f"data.storage={config.data.storage!r} is not one of {STORAGES}")
     return config
 
 

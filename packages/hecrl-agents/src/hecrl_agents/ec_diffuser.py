@@ -25,6 +25,8 @@ from torch import nn
 
 from hecrl_agents.diffusion import AdaLNTransformer, CosineSchedule, sinusoidal_embedding
 from hecrl_agents.iql import FUSED_ADAM
+from hecrl_data.episode_file import DatasetError
+from hecrl_data.stats import FeatureStats, dataset_stats
 
 OBS_KEY = "observations/observation"
 _SAMPLE_SEED_OFFSET = 7919  # test-time noise stream differs from the training one of the same seed
@@ -130,6 +132,16 @@ def window_stats(observations: np.ndarray, actions: np.ndarray) -> dict[str, np.
     }
 
 
+def window_limits(observations: FeatureStats, actions: FeatureStats) -> dict[str, np.ndarray]:
+    """``window_stats`` from streamed statistics (``hecrl_data.stats``) of the observations and actions."""
+    return {
+        "obs_min": observations.minimum.astype(np.float32),
+        "obs_max": observations.maximum.astype(np.float32),
+        "action_min": actions.minimum.astype(np.float32),
+        "action_max": actions.maximum.astype(np.float32),
+    }
+
+
 def _limits(low, high, name: str, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Min-max limits with constant dims widened by +-1 (the reference's 'safe' limits normaliser)."""
     low = torch.as_tensor(np.asarray(low, dtype=np.float32).copy())
@@ -187,16 +199,17 @@ class ECDiffuser(nn.Module):
     def from_dataset(
         cls, dataset, config: ECDiffuserConfig | None = None, seed: int = 0, observation_key=OBS_KEY
     ):
-        """An agent sized for ``dataset`` with normalisation limits from its train split."""
-        data, _ = dataset.load([observation_key, "actions"], "train")
-        observations = data[observation_key]
-        if observations.ndim != 3:
+        """An agent sized for ``dataset`` with normalisation limits from its train split (streamed)."""
+        spec = dataset.keys().get(observation_key)
+        if spec is None:
+            raise DatasetError(f"{dataset.root}: no key {observation_key!r}; it has {sorted(dataset.keys())}")
+        shape = tuple(spec["shape"])
+        if len(shape) != 2:
             raise ValueError(
-                f"{observation_key!r} frames are {observations.shape[1:]}; "
-                "EC-Diffuser needs entity frames (M, F)"
+                f"{observation_key!r} frames are {shape}; EC-Diffuser needs entity frames (M, F)"
             )
-        stats = window_stats(observations, data["actions"])
-        return cls(observations.shape[1:], data["actions"].shape[1], stats, config, seed)
+        stats = window_limits(dataset_stats(dataset, observation_key), dataset_stats(dataset, "actions"))
+        return cls(shape, dataset.keys()["actions"]["shape"][0], stats, config, seed)
 
     # ----- data -----
     @property

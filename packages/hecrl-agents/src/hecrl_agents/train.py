@@ -31,7 +31,7 @@ from hecrl_agents.config import (
     to_dict,
 )
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL
-from hecrl_agents.ec_diffuser import ECDiffuser, window_stats
+from hecrl_agents.ec_diffuser import ECDiffuser, window_limits
 from hecrl_agents.evaluate import evaluate
 from hecrl_agents.iql import GCIQL, HIQL
 from hecrl_agents.malloc import tune_malloc
@@ -39,6 +39,8 @@ from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_data.dataset import Dataset
 from hecrl_data.episode_file import DatasetError
 from hecrl_data.sampler import GoalConditionedSampler, SamplerConfig
+from hecrl_data.stats import dataset_stats
+from hecrl_data.storage import FrameStore
 from hecrl_data.windows import WindowSampler
 
 AGENT_CLASSES = {
@@ -79,7 +81,9 @@ def make_agent(config: TrainConfig, obs_shape: tuple, action_dim: int, stats, se
         raise ConfigError(f"agent={config.agent}: {error}") from error
 
 
-def build_agent(config: TrainConfig, dataset: Dataset, device: torch.device):
+def build_agent(config: TrainConfig, dataset: Dataset, device: torch.device, store: FrameStore | None = None):
+    """An untrained agent sized for ``dataset``, its normalisation statistics streamed from the sampler's
+    ``store`` when it holds the keys (no second pass over the data), else from the episode files."""
     spec = dataset.keys().get(OBS_KEY)
     if spec is None:
         raise ConfigError(f"{dataset.root} has no {OBS_KEY!r}")
@@ -92,11 +96,16 @@ def build_agent(config: TrainConfig, dataset: Dataset, device: torch.device):
         raise ConfigError(
             f"agent={config.agent} needs entity observations (M, F); {dataset.root} has {spec['shape']}"
         )
-    frames, _ = dataset.load([OBS_KEY, "actions"] if config.agent == "ec-diffuser" else [OBS_KEY])
+
+    def stats(key: str):
+        if store is not None and key in store.arrays:
+            return store.stats(key)
+        return dataset_stats(dataset, key, "train")
+
     if config.agent == "ec-diffuser":
-        stats = window_stats(frames[OBS_KEY], frames["actions"])
+        stats = window_limits(stats(OBS_KEY), stats("actions"))
     else:
-        stats = ObsNormalizer.from_frames(frames[OBS_KEY])
+        stats = ObsNormalizer.from_stats(stats(OBS_KEY))
     action_dim = dataset.keys()["actions"]["shape"][0]
     return make_agent(config, tuple(spec["shape"]), action_dim, stats, seed=config.seed).to(device)
 
@@ -155,14 +164,15 @@ class Trainer:
         self.device = resolve_device(config.device)
         self.out = Path(config.out)
         self.dataset = Dataset(config.dataset)
+        storage = {"storage": config.data.storage, "cache_dir": config.data.cache_dir}
         if config.agent == "ec-diffuser":
             self.sampler = WindowSampler(
-                self.dataset, config.ecd.horizon, batch_size=config.batch_size, seed=config.seed
+                self.dataset, config.ecd.horizon, batch_size=config.batch_size, seed=config.seed, **storage
             )
         else:
             sampler_config = SamplerConfig(batch_size=config.batch_size, subgoal_steps=config.subgoal_steps)
-            self.sampler = GoalConditionedSampler(self.dataset, sampler_config, seed=config.seed)
-        self.agent = build_agent(config, self.dataset, self.device)
+            self.sampler = GoalConditionedSampler(self.dataset, sampler_config, seed=config.seed, **storage)
+        self.agent = build_agent(config, self.dataset, self.device, store=self.sampler.store)
         if config.compile:
             compile_networks(self.agent)
         self.step = 0
@@ -196,7 +206,8 @@ class Trainer:
         if not path.is_file():
             return False
         checkpoint = torch.load(path, map_location=self.device, weights_only=False)
-        free = ("steps", "eval", "device", "eval_every", "log_every", "compile")  # may change on resume
+        # may change on resume (data: where the arrays live; the batches are the same)
+        free = ("steps", "eval", "device", "eval_every", "log_every", "compile", "data")
         saved = _training_settings(checkpoint["config"], free)
         current = _training_settings(to_dict(self.config), free)
         if saved != current:

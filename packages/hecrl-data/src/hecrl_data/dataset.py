@@ -14,6 +14,7 @@ before each action, then the final one) and T values of ``actions``, ``rewards``
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -128,20 +129,47 @@ class Dataset:
     def load(self, keys: list[str], split: str = "train") -> tuple[dict[str, np.ndarray], np.ndarray]:
         """Concatenate ``keys`` over the split's episodes; also returns each episode's transition count.
 
-        Meant for small keys (states, actions, achieved goals): the result is held in RAM.
+        The result is held in RAM (for larger data see ``hecrl_data.storage``). Each key's array is
+        allocated once at its final size and filled episode by episode, so the peak is the result plus
+        one episode, not twice the result.
         """
-        parts: dict[str, list[np.ndarray]] = {key: [] for key in keys}
-        lengths = []
-        for index in self.episodes(split):
+        indices = self.episodes(split)
+        if not indices:
+            raise DatasetError(f"{self.root}: split {split!r} has no complete episodes")
+        lengths, rows, entries = [], {key: [] for key in keys}, {}
+        for index in indices:  # first pass: sizes only (each file's index)
+            with self.open_episode(index, split) as ep:
+                lengths.append(ep.length("actions"))
+                for key in keys:
+                    entry = ep.entry(key)
+                    first = entries.setdefault(key, entry)
+                    if entry["shape"][1:] != first["shape"][1:] or entry["dtype"] != first["dtype"]:
+                        raise DatasetError(
+                            f"{ep.path}: key {key!r} has frames {entry['shape'][1:]} {entry['dtype']}, "
+                            f"other episodes {first['shape'][1:]} {first['dtype']}"
+                        )
+                    rows[key].append(entry["shape"][0])
+        arrays = {
+            key: np.empty((sum(rows[key]), *entries[key]["shape"][1:]), dtype=np.dtype(entries[key]["dtype"]))
+            for key in keys
+        }
+        starts = {key: 0 for key in keys}
+        for position, index in enumerate(indices):  # second pass: the frames, into place
             with self.open_episode(index, split) as ep:
                 for key in keys:
-                    parts[key].append(ep.read(key))
-                lengths.append(ep.length("actions"))
-        if not lengths:
-            raise DatasetError(f"{self.root}: split {split!r} has no complete episodes")
-        return {key: np.concatenate(values) for key, values in parts.items()}, np.array(
-            lengths, dtype=np.int64
-        )
+                    n = rows[key][position]
+                    arrays[key][starts[key] : starts[key] + n] = ep.read(key)
+                    starts[key] += n
+        return arrays, np.array(lengths, dtype=np.int64)
+
+    def fingerprint(self, split: str = "train") -> str:
+        """Changes whenever the split's episode files or the metadata's keys change (names, sizes and
+        modification times; nothing is read), e.g. after ``hecrl-collect --resume`` added episodes."""
+        digest = hashlib.sha256(json.dumps([split, self.keys()], sort_keys=True).encode())
+        for index in self.episodes(split):
+            info = episode_path(self.root, split, index).stat()
+            digest.update(f"{index}:{info.st_size}:{info.st_mtime_ns};".encode())
+        return digest.hexdigest()
 
     def make_env(self, **overrides) -> gym.Env:
         """The environment the data came from (``gymnasium.make`` of the recorded ID and kwargs)."""

@@ -104,6 +104,12 @@ class EpisodeFile:
     def length(self, key: str) -> int:
         return self._entry(key)["shape"][0]
 
+    def entry(self, key: str) -> dict:
+        """How ``key`` is stored: ``shape`` (frames first), ``dtype``, ``chunks`` ([first frame, frames]
+        per stored chunk) and ``constant`` (one stored frame stands for all). A copy, safe to change."""
+        entry = self._entry(key)
+        return {**entry, "shape": list(entry["shape"]), "chunks": [list(c) for c in entry["chunks"]]}
+
     def _entry(self, key: str) -> dict:
         if key not in self.index:
             raise DatasetError(f"{self.path}: no key {key!r}; the episode has {sorted(self.index)}")

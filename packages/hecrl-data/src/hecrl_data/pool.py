@@ -110,7 +110,7 @@ class FrameStream:
 
     def _chunks(self, episode: int) -> list[tuple[int, int]]:
         with self.dataset.open_episode(episode, self.split) as ep:
-            return [tuple(c) for c in ep._entry(self.key)["chunks"]]
+            return [tuple(c) for c in ep.entry(self.key)["chunks"]]
 
     def _produce(self, seed: int) -> None:
         try:

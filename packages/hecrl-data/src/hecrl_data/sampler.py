@@ -15,10 +15,12 @@ and then i uniformly among its T transitions, plus goals drawn from frames of th
   vectorised success test (0 when it holds, else -1); ``masks`` are 1 (no terminal at the goal, as in
   the paper) unless ``done_on_success``.
 
-State data are held in RAM. Pixel observations are read from disk: the sampler keeps a pool of
-decompressed episodes that a background thread keeps refreshing (see ``EpisodePool``). Which episodes
-are in the pool when depends on that thread's timing, so disk-backed batches are not reproducible from
-the seed alone (in-RAM batches are).
+States and latents (float frames) come from a ``FrameStore``: in RAM or memory-mapped from the
+dataset's memmap cache (``storage``), with bit-identical batches either way; float16 frames are
+returned as float32. Pixel observations are read from disk: the sampler keeps a pool of decompressed
+episodes that a background thread keeps refreshing (see ``EpisodePool``). Which episodes are in the pool
+when depends on that thread's timing, so pool-backed batches are not reproducible from the seed alone
+(the others are).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import numpy as np
 from hecrl_data.dataset import Dataset
 from hecrl_data.episode_file import DatasetError
 from hecrl_data.pool import EpisodePool
+from hecrl_data.storage import RESIDENT_LIMIT, open_store
 
 
 @dataclass
@@ -100,7 +103,13 @@ class GoalConditionedSampler:
         seed: int | None = None,
         in_memory: bool | None = None,
         reward_fn=None,
+        storage: str = "auto",
+        cache_dir: str | None = None,
+        resident_limit: int = RESIDENT_LIMIT,
     ):
+        """``in_memory``: observations from the store (default for float frames) or from a pool of
+        decompressed episodes (default for images). ``storage``, ``cache_dir``, ``resident_limit``: where
+        the store keeps its arrays (see ``hecrl_data.storage.open_store``)."""
         self.config = config or SamplerConfig()
         self.rng = np.random.default_rng(seed)
         self.dataset = dataset
@@ -111,11 +120,16 @@ class GoalConditionedSampler:
                 raise DatasetError(
                     f"{dataset.root}: no key {key!r} to sample from; the dataset has {sorted(keys)}"
                 )
-        small, lengths = dataset.load(["actions", cfg.achieved_goal_key], split)
-        self.actions = small["actions"]
-        self.achieved = small[cfg.achieved_goal_key]
+        obs_spec = keys[cfg.observation_key]
+        is_image = np.dtype(obs_spec["dtype"]).kind == "u" and len(obs_spec["shape"]) >= 3
+        self.in_memory = not is_image if in_memory is None else in_memory
+        stored = ["actions", cfg.achieved_goal_key] + ([cfg.observation_key] if self.in_memory else [])
+        self.store = open_store(dataset, stored, split, storage, cache_dir, resident_limit)
+        self.actions = self.store.arrays["actions"]
+        self.achieved = self.store.arrays[cfg.achieved_goal_key]
+        lengths = self.store.lengths
         self.lengths = lengths  # transitions per episode, by position in the split
-        self.episode_ids = np.array(dataset.episodes(split))  # position -> episode index on disk
+        self.episode_ids = self.store.episodes  # position -> episode index on disk
         self._positions = np.zeros(self.episode_ids.max() + 1, dtype=np.int64)
         self._positions[self.episode_ids] = np.arange(len(self.episode_ids))
         self.frame_offsets = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])
@@ -124,19 +138,16 @@ class GoalConditionedSampler:
             raise ValueError(
                 f"batch_size={cfg.batch_size} is larger than the split's {int(lengths.sum())} transitions"
             )
-        frame_bytes = (
-            int(np.prod(keys[cfg.observation_key]["shape"]))
-            * np.dtype(keys[cfg.observation_key]["dtype"]).itemsize
-        )
-        self.in_memory = frame_bytes <= 4096 if in_memory is None else in_memory
         if self.in_memory:
-            self.observations = dataset.load([cfg.observation_key], split)[0][cfg.observation_key]
+            self.observations = self.store.arrays[cfg.observation_key]
             self.pool = None
         else:
             self.observations = None
             self.pool = EpisodePool(
                 dataset, split, cfg.observation_key, cfg.pool_episodes, seed=self.rng.integers(2**63)
             )
+        dtype = np.dtype(obs_spec["dtype"])
+        self._widen = dtype.kind == "f" and dtype.itemsize < 4  # float16 storage: float32 batches
         if reward_fn is None:
             env = dataset.make_env()
             reward_fn = env.unwrapped.compute_reward
@@ -205,6 +216,7 @@ class GoalConditionedSampler:
         }
         if self.pool is not None:
             self.pool.batch_done()
+        self.store.batch_done()
         return batch
 
     def close(self) -> None:
@@ -225,12 +237,13 @@ class GoalConditionedSampler:
         return out
 
     def _frames(self, episodes: np.ndarray, t: np.ndarray, snapshot: dict | None) -> np.ndarray:
-        """Frames t of episodes (positions in this split), from RAM or from the pool snapshot."""
+        """Frames t of episodes (positions in this split), from the store or from the pool snapshot."""
         if snapshot is None:
-            return self.observations[self.frame_offsets[episodes] + t]
-        first = snapshot[int(self.episode_ids[episodes[0]])]
-        out = np.empty((len(t), *first.shape[1:]), dtype=first.dtype)
-        for position in np.unique(episodes):
-            rows = episodes == position
-            out[rows] = snapshot[int(self.episode_ids[position])][t[rows]]
-        return out
+            frames = self.observations[self.frame_offsets[episodes] + t]
+        else:
+            first = snapshot[int(self.episode_ids[episodes[0]])]
+            frames = np.empty((len(t), *first.shape[1:]), dtype=first.dtype)
+            for position in np.unique(episodes):
+                rows = episodes == position
+                frames[rows] = snapshot[int(self.episode_ids[position])][t[rows]]
+        return frames.astype(np.float32) if self._widen else frames

@@ -9,8 +9,9 @@ frames f_0..f_T and actions a_0..a_{T-1}, the window of horizon H has H slots:
 - slot H-1: the goal f_T (the episode's final frame, i.e. hindsight) with a zero action placeholder.
 
 Actions are returned raw; the agent normalises them, so the placeholder is the *normalised* raw zero,
-as in the reference. Observations are held in RAM (states or encoded latents), so batches are
-reproducible from the seed.
+as in the reference. Observations (states or encoded latents) and actions come from a ``FrameStore``,
+in RAM or memory-mapped (``storage``), so batches are reproducible from the seed and identical either
+way; float16 frames are returned as float32.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 
 from hecrl_data.dataset import Dataset
 from hecrl_data.episode_file import DatasetError
+from hecrl_data.storage import RESIDENT_LIMIT, open_store
 
 
 class WindowSampler:
@@ -32,7 +34,11 @@ class WindowSampler:
         split: str = "train",
         seed: int | None = None,
         observation_key: str = "observations/observation",
+        storage: str = "auto",
+        cache_dir: str | None = None,
+        resident_limit: int = RESIDENT_LIMIT,
     ):
+        """``storage``, ``cache_dir``, ``resident_limit``: see ``hecrl_data.storage.open_store``."""
         if horizon < 2:
             raise ValueError(f"horizon={horizon}: a window needs at least 2 slots (a state and the goal)")
         if batch_size < 1:
@@ -46,11 +52,15 @@ class WindowSampler:
         if len(spec["shape"]) != 2 or np.dtype(spec["dtype"]).kind != "f":
             raise DatasetError(
                 f"{dataset.root}: {observation_key!r} frames are {spec['shape']} {spec['dtype']}; "
-                "WindowSampler needs float entity frames (M, F) held in RAM (states or encoded latents)"
+                "WindowSampler needs float entity frames (M, F) (states or encoded latents)"
             )
-        data, lengths = dataset.load([observation_key, "actions"], split)
-        self.observations = data[observation_key]
-        self.actions = data["actions"].astype(np.float32)
+        self.store = open_store(
+            dataset, [observation_key, "actions"], split, storage, cache_dir, resident_limit
+        )
+        self.observations = self.store.arrays[observation_key]
+        self.actions = self.store.arrays["actions"]
+        self._widen = self.observations.dtype.itemsize < 4  # float16 storage: float32 batches
+        lengths = self.store.lengths
         self.lengths = lengths  # transitions per episode
         total = int(lengths.sum())
         if total < batch_size:
@@ -75,13 +85,18 @@ class WindowSampler:
         frames = self.frame_offsets[episodes][:, None] + np.where(real, k, T[:, None])
         steps = self.action_offsets[episodes][:, None] + np.minimum(k, T[:, None] - 1)
         actions = np.where(real[..., None], self.actions[steps], 0.0).astype(np.float32)
-        return {
-            "observations": self.observations[frames],
+        batch = {
+            "observations": self._float32(self.observations[frames]),
             "actions": actions,
-            "goals": self.observations[self.frame_offsets[episodes] + T],
+            "goals": self._float32(self.observations[self.frame_offsets[episodes] + T]),
             "episode": episodes,
             "t": t,
         }
+        self.store.batch_done()
+        return batch
+
+    def _float32(self, frames: np.ndarray) -> np.ndarray:
+        return frames.astype(np.float32) if self._widen else frames
 
     def close(self) -> None:
         """Nothing to release (kept for the trainer's sampler interface)."""

@@ -34,6 +34,8 @@ class EncodeConfig:
     """Images per encoder call."""
     allow_other_env: bool = False
     """Encode with an encoder trained on another env's images (normally an error)."""
+    storage_dtype: str = "float32"
+    """Stored latent dtype: float32, or float16 (half the disk and memory); recorded; batches are float32."""
 
 
 def _usage(command: str, cls) -> str:
@@ -83,6 +85,7 @@ def encode(argv: list[str]) -> int:
         precision=config.precision,
         batch_size=config.batch_size,
         allow_other_env=config.allow_other_env,
+        storage_dtype=config.storage_dtype,
     )
     summary = dataset.summary()
     print(json.dumps({k: summary[k] for k in ("path", "env_id", "episodes_present", "keys")}, indent=2))

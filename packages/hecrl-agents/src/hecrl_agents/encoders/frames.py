@@ -50,7 +50,7 @@ class ImageStream:
         self.units: list[tuple[int, int, int]] = []  # (episode, first frame, frames) per stored chunk
         for episode in dataset.episodes(split):
             with dataset.open_episode(episode, split) as ep:
-                entry = ep._entry(key)
+                entry = ep.entry(key)
                 chunks = [[0, entry["shape"][0]]] if entry.get("constant") else entry["chunks"]
                 self.units += [(episode, int(first), int(count)) for first, count in chunks]
         if not self.units:

@@ -1,12 +1,14 @@
 """``hecrl-train encode``: write a latent dataset from a pixel dataset with a frozen encoder, once.
 
 The latent dataset is an ordinary hecrl-data dataset: ``observations/observation`` and
-``observations/goal`` hold latents, (views * K, 14) float32 particles for DLP (view 0 first) or flat
-(views * D,) float32 vectors for the VQ-VAE; every other key (actions, achieved goals, infos, ...) is
-copied unchanged. The metadata keeps the pixel dataset's ``env_id`` and ``env_kwargs`` (so the env made
-from it is the pixel env, which hecrl-eval wraps with the encoder) and adds an ``encoder`` entry: the
-checkpoint's absolute path and SHA-256, kind, config, particles per view, precision and memory layout,
-and the source dataset.
+``observations/goal`` hold latents, (views * K, 14) particles for DLP (view 0 first) or flat (views * D,)
+vectors for the VQ-VAE, stored as float32 or, with ``storage_dtype="float16"``, as float16 (half the
+disk, cache and RAM; about three significant digits, which the normalised agent inputs do not need
+beyond; the samplers return float32 batches either way); every other key (actions, achieved goals,
+infos, ...) is copied unchanged. The metadata keeps the pixel dataset's ``env_id`` and ``env_kwargs``
+(so the env made from it is the pixel env, which hecrl-eval wraps with the encoder) and adds an
+``encoder`` entry: the checkpoint's absolute path and SHA-256, kind, config, particles per view,
+precision, memory layout and storage dtype, and the source dataset.
 
 Writing is episode by episode, each file atomic (as hecrl-collect), so an interrupted run keeps its
 finished episodes and running the same command again encodes only the missing ones. Goal images, which
@@ -28,6 +30,8 @@ from hecrl_data.dataset import SPLITS, Dataset, episode_path, write_metadata
 from hecrl_data.episode_file import DatasetError, EpisodeFile, write_episode
 
 IMAGE_KEYS = ("observations/observation", "observations/goal")
+STORAGE_DTYPES = ("float32", "float16")
+FLOAT16_MAX = float(np.finfo(np.float16).max)
 
 
 def _image_keys(dataset: Dataset) -> list[str]:
@@ -56,19 +60,34 @@ def encoder_entry(path: Path, checkpoint: dict, encoder: FrozenEncoder, source: 
     }
 
 
-def encode_episode(encoder: FrozenEncoder, ep: EpisodeFile, keys: list[str]) -> dict[str, np.ndarray]:
+def encode_episode(
+    encoder: FrozenEncoder, ep: EpisodeFile, keys: list[str], storage_dtype: str = "float32"
+) -> dict[str, np.ndarray]:
     arrays = {}
     for key in ep.keys():
         if key not in keys:
             arrays[key] = ep.read(key)
             continue
-        entry = ep._entry(key)
+        entry = ep.entry(key)
         if entry.get("constant"):  # e.g. the goal image: encode one frame, repeat it
             one = encoder.encode_observation(ep.read(key, 0, 1))
-            arrays[key] = np.repeat(one, entry["shape"][0], axis=0)
+            latents = np.repeat(one, entry["shape"][0], axis=0)
         else:
-            arrays[key] = encoder.encode_observation(ep.read(key))
+            latents = encoder.encode_observation(ep.read(key))
+        arrays[key] = _stored(latents, storage_dtype, ep, key)
     return arrays
+
+
+def _stored(latents: np.ndarray, storage_dtype: str, ep: EpisodeFile, key: str) -> np.ndarray:
+    if storage_dtype == "float32":
+        return latents.astype(np.float32, copy=False)
+    peak = float(np.abs(latents).max(initial=0.0))
+    if not peak <= FLOAT16_MAX:
+        raise EncoderError(
+            f"{ep.path}: {key!r} latents reach {peak:g}, beyond float16's range ({FLOAT16_MAX:g}); "
+            "encode with storage_dtype=float32"
+        )
+    return latents.astype(np.float16)
 
 
 def encode_dataset(
@@ -81,8 +100,12 @@ def encode_dataset(
     batch_size: int = 64,
     channels_last: bool | None = None,
     allow_other_env: bool = False,
+    storage_dtype: str = "float32",
 ) -> Dataset:
-    """Encode every episode of the pixel dataset ``dataset`` into ``out`` (resuming if it exists)."""
+    """Encode every episode of the pixel dataset ``dataset`` into ``out`` (resuming if it exists); the
+    latents are stored as ``storage_dtype`` (float32 or float16)."""
+    if storage_dtype not in STORAGE_DTYPES:
+        raise EncoderError(f"storage_dtype={storage_dtype!r} is not one of {STORAGE_DTYPES}")
     source = Dataset(dataset)
     keys = _image_keys(source)
     path = Path(checkpoint)
@@ -94,13 +117,13 @@ def encode_dataset(
             f"{source.root} holds {size}x{size} images; "
             f"{path} encodes {encoder.image_size}x{encoder.image_size}"
         )
-    entry = encoder_entry(path, saved, encoder, source)
+    entry = {**encoder_entry(path, saved, encoder, source), "storage_dtype": storage_dtype}
     root = Path(out)
     if root.resolve() == source.root.resolve():
         raise EncoderError(f"out={root} is the pixel dataset itself; choose another directory")
 
     with source.open_episode(*_first_episode(source)) as ep:
-        probe = {k: encoder.encode_observation(ep.read(k, 0, 1)) for k in keys}
+        probe = {k: encoder.encode_observation(ep.read(k, 0, 1)).astype(storage_dtype) for k in keys}
     metadata = dict(source.metadata)
     metadata["keys"] = {
         k: {"shape": list(probe[k].shape[1:]), "dtype": probe[k].dtype.str} if k in probe else spec
@@ -110,11 +133,12 @@ def encode_dataset(
     metadata = json.loads(json.dumps(metadata))
     if (root / "metadata.json").exists():
         existing = json.loads((root / "metadata.json").read_text())
-        for field in ("sha256", "source_dataset", "precision", "channels_last"):
-            if existing.get("encoder", {}).get(field) != entry[field]:
+        made = {"storage_dtype": "float32", **existing.get("encoder", {})}  # older datasets: float32
+        for field in ("sha256", "source_dataset", "precision", "channels_last", "storage_dtype"):
+            if made.get(field) != entry[field]:
                 raise EncoderError(
                     f"{root} holds latents made with encoder {field}="
-                    f"{existing.get('encoder', {}).get(field)!r}; this run has {entry[field]!r}: "
+                    f"{made.get(field)!r}; this run has {entry[field]!r}: "
                     "use the original settings to finish it, or a new out="
                 )
         metadata["created"] = existing.get("created")
@@ -132,7 +156,7 @@ def encode_dataset(
     started = time.perf_counter()
     for split, index in todo:
         with source.open_episode(index, split) as ep:
-            arrays = encode_episode(encoder, ep, keys)
+            arrays = encode_episode(encoder, ep, keys, storage_dtype)
         write_episode(episode_path(root, split, index), arrays)
         bar.update(len(arrays[keys[0]]) * views)
     bar.close()
