@@ -184,8 +184,39 @@ def test_latent_dataset_round_trip(latents, pixels):
     normalizer = ObsNormalizer.from_frames(frames["observations/observation"])
     assert normalizer.mean.shape == (expected[-1],)  # per feature: 14 (pooled over particles) or D
     normed = normalizer(torch.from_numpy(frames["observations/observation"])).reshape(-1, expected[-1])
-    assert normed.abs().max() <= 5.0
+    flat = frames["observations/observation"].reshape(-1, expected[-1]).astype(np.float64)
+    reference = np.clip((flat - flat.mean(0)) / np.sqrt(flat.var(0, ddof=1) + 1e-6), -5.0, 5.0)
+    np.testing.assert_allclose(normed.numpy(), reference, atol=1e-4)  # standardised per feature
+    far = normalizer(torch.full((2, expected[-1]), 1e6))
+    assert torch.equal(far, torch.full_like(far, 5.0))  # and clipped at 5 standard deviations
     assert torch.allclose(normed[:, normalizer.var > 1e-4].mean(0), torch.zeros(1), atol=1e-3)
+
+
+def test_float16_latent_storage(latents, pixels, tmp_path):
+    kind, checkpoint, full = latents
+    half = encode_dataset(
+        checkpoint, pixels.root, tmp_path / "half", batch_size=5, precision="fp32", storage_dtype="float16"
+    )
+    for key in ("observations/observation", "observations/goal"):
+        assert half.keys()[key] == {**full.keys()[key], "dtype": "<f2"}
+        stored = half.episode(0)[key]
+        assert stored.dtype == np.float16
+        np.testing.assert_allclose(stored, full.episode(0)[key], rtol=1e-3, atol=1e-4)
+    assert half.metadata["encoder"]["storage_dtype"] == "float16"
+    assert full.metadata["encoder"]["storage_dtype"] == "float32"
+    assert half.validate() == []
+    for storage in ("ram", "memmap"):
+        sampler = GoalConditionedSampler(
+            half, SamplerConfig(batch_size=8, subgoal_steps=2), seed=0, storage=storage
+        )
+        batch = sampler.sample()
+        assert sampler.observations.dtype == np.float16
+        for key in ("observations", "next_observations", "value_goals", "policy_goals", "subgoals"):
+            assert batch[key].dtype == np.float32
+    with pytest.raises(EncoderError, match=r"storage_dtype='float16'; this run has 'float32'"):
+        encode_dataset(checkpoint, pixels.root, half.root, precision="fp32")
+    with pytest.raises(EncoderError, match=r"storage_dtype='bfloat16' is not one of"):
+        encode_dataset(checkpoint, pixels.root, tmp_path / "x", storage_dtype="bfloat16")
 
 
 def test_encoding_resumes_and_refuses_another_encoder(latents, pixels, tmp_path):
