@@ -26,7 +26,7 @@ from hecrl_data.stats import FeatureStats, array_stats
 
 STORAGES = ("auto", "ram", "memmap")
 AUTO_MEMMAP_BYTES = 1 << 30
-RESIDENT_LIMIT = 2 << 30
+RESIDENT_LIMIT = 1 << 30
 CHECK_EVERY = 4  # batches between two looks at the resident size (memmap caches over the limit only)
 PAGE = 4096
 
