@@ -84,10 +84,9 @@ SAMPLED = ("actions", "observations/achieved_goal", "observations/observation")
 
 
 # ----- synthetic datasets -----
-def write_dataset(root: Path, layout: Layout, frames: int) -> dict:
+def synthetic_dataset(root: Path, layout: Layout, frames: int) -> dict:
     """A dataset of ``frames`` frames (episodes of STEPS transitions) in ``layout``."""
-    from hecrl_data.dataset import episode_path, write_metadata
-    from hecrl_data.episode_file import FORMAT_VERSION, write_episode
+    from hecrl_data.dataset import write_dataset
 
     episodes = max(1, round(frames / (STEPS + 1)))
     rng = np.random.default_rng(0)
@@ -97,45 +96,23 @@ def write_dataset(root: Path, layout: Layout, frames: int) -> dict:
     ]
     achieved = rng.uniform(-0.3, 0.3, (STEPS + 1, *ACHIEVED))
     actions = rng.uniform(-1, 1, (STEPS, *ACTIONS)).astype(np.float32)
-    (root / "episodes").mkdir(parents=True)
-    started = time.perf_counter()
-    for e in range(episodes):
+
+    def episode(e: int) -> dict[str, np.ndarray]:
         obs = np.roll(pool[e % POOL], e, axis=0)
-        write_episode(
-            episode_path(root, "train", e),
-            {
-                "observations/observation": obs,
-                "observations/goal": np.repeat(obs[-1:], STEPS + 1, axis=0),
-                "observations/achieved_goal": np.roll(achieved, e, axis=0),
-                "observations/desired_goal": np.repeat(achieved[-1:], STEPS + 1, axis=0),
-                "actions": np.roll(actions, e, axis=0),
-                "rewards": np.full(STEPS, -1.0, np.float32),
-                "terminations": np.zeros(STEPS, bool),
-                "truncations": np.r_[np.zeros(STEPS - 1, bool), True],
-            },
-        )
-    spec = {"shape": list(layout.shape), "dtype": dtype.str}
-    keys = {
-        "observations/observation": spec,
-        "observations/goal": spec,
-        "observations/achieved_goal": {"shape": list(ACHIEVED), "dtype": "<f8"},
-        "observations/desired_goal": {"shape": list(ACHIEVED), "dtype": "<f8"},
-        "actions": {"shape": list(ACTIONS), "dtype": "<f4"},
-        "rewards": {"shape": [], "dtype": "<f4"},
-        "terminations": {"shape": [], "dtype": "|b1"},
-        "truncations": {"shape": [], "dtype": "|b1"},
-    }
-    meta = {
-        "format": FORMAT_VERSION,
-        "env_id": ENV_ID,
-        "env_kwargs": {"obs_type": "state"},
-        "episode_length": STEPS,
-        "keys": keys,
-        "episodes": {"train": episodes, "val": 0},
-        "transitions": {"train": episodes * STEPS, "val": 0},
-        "synthetic": True,
-    }
-    write_metadata(root, meta)
+        return {
+            "observations/observation": obs,
+            "observations/goal": np.repeat(obs[-1:], STEPS + 1, axis=0),
+            "observations/achieved_goal": np.roll(achieved, e, axis=0),
+            "observations/desired_goal": np.repeat(achieved[-1:], STEPS + 1, axis=0),
+            "actions": np.roll(actions, e, axis=0),
+            "rewards": np.full(STEPS, -1.0, np.float32),
+            "terminations": np.zeros(STEPS, bool),
+            "truncations": np.r_[np.zeros(STEPS - 1, bool), True],
+        }
+
+    started = time.perf_counter()
+    meta = {"env_id": ENV_ID, "env_kwargs": {"obs_type": "state"}, "episode_length": STEPS, "synthetic": True}
+    write_dataset(root, (episode(e) for e in range(episodes)), meta)
     size = sum(f.stat().st_size for f in (root / "episodes").iterdir())
     return {
         "episodes": episodes,
@@ -359,7 +336,7 @@ def main() -> None:
         for frames in sizes:
             root = base / f"{name}-{frames}"
             print(f"{name} {frames} frames: writing ...", flush=True)
-            written = write_dataset(root / "data", layout, frames)
+            written = synthetic_dataset(root / "data", layout, frames)
             build = run_child("build", str(root / "data"))
             mapped = run_child("train", str(root / "data"), str(root / "run-memmap"), name, "memmap", updates)
             fits = 1.5 * build["cache_bytes"] + 4e9 < available_bytes()

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from hecrl_agents.ec_diffuser import ECDiffuser, ECDiffuserConfig, TrajectoryDenoiser, window_stats
-from hecrl_data.dataset import Dataset, episode_path, write_metadata
-from hecrl_data.episode_file import FORMAT_VERSION, DatasetError, write_episode
+from hecrl_data.dataset import write_dataset as write_arrays
+from hecrl_data.episode_file import DatasetError
 from hecrl_data.windows import WindowSampler
 
 TINY = dict(embed_dim=32, hidden_dim=32, heads=4, layers=2, precision="float32")
@@ -23,25 +23,11 @@ def one_thread():
 
 def write_dataset(root, episodes, obs_dtype=np.float32):
     """A dataset directory from (frames (T + 1, M, F), actions (T, A)) pairs (train split)."""
-    (root / "episodes").mkdir(parents=True)
-    for i, (frames, actions) in enumerate(episodes):
-        write_episode(
-            episode_path(root, "train", i),
-            {"observations/observation": frames.astype(obs_dtype), "actions": actions.astype(np.float32)},
-        )
-    frames, actions = episodes[0]
-    keys = {
-        "observations/observation": {"shape": list(frames.shape[1:]), "dtype": np.dtype(obs_dtype).str},
-        "actions": {"shape": list(actions.shape[1:]), "dtype": np.dtype(np.float32).str},
-    }
-    meta = {
-        "format": FORMAT_VERSION,
-        "env_id": "synthetic",
-        "keys": keys,
-        "episodes": {"train": len(episodes)},
-    }
-    write_metadata(root, meta)
-    return Dataset(root)
+    arrays = (
+        {"observations/observation": frames.astype(obs_dtype), "actions": actions.astype(np.float32)}
+        for frames, actions in episodes
+    )
+    return write_arrays(root, arrays, {"env_id": "synthetic"})
 
 
 @pytest.fixture(scope="module")

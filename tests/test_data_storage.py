@@ -13,8 +13,8 @@ import hecrl_data.storage as storage
 from hecrl_agents.config import ConfigError, build_config
 from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_data.collect import CollectConfig, collect
-from hecrl_data.dataset import Dataset, episode_path, write_metadata
-from hecrl_data.episode_file import FORMAT_VERSION, DatasetError, write_episode
+from hecrl_data.dataset import Dataset, episode_path, write_dataset
+from hecrl_data.episode_file import DatasetError
 from hecrl_data.sampler import GoalConditionedSampler, GoalDistribution, SamplerConfig
 from hecrl_data.stats import FeatureStats, dataset_stats, merged
 from hecrl_data.storage import open_store
@@ -34,29 +34,15 @@ def state(tmp_path_factory):
 def write_latents(root, lengths, seed=0, dtype=np.float16):
     """A latent-like dataset: (T + 1, 6, 5) frames of ``dtype``, (T, 3) actions, (T + 1, 2) achieved goals."""
     rng = np.random.default_rng(seed)
-    (root / "episodes").mkdir(parents=True, exist_ok=True)
-    for index, T in enumerate(lengths):
-        write_episode(
-            episode_path(root, "train", index),
-            {
-                OBS: (rng.normal(size=(T + 1, 6, 5)) * 3 + 10).astype(dtype),
-                ACHIEVED: rng.uniform(size=(T + 1, 2)),
-                "actions": rng.uniform(-1, 1, (T, 3)).astype(np.float32),
-            },
-        )
-    keys = {
-        OBS: {"shape": [6, 5], "dtype": np.dtype(dtype).str},
-        ACHIEVED: {"shape": [2], "dtype": "<f8"},
-        "actions": {"shape": [3], "dtype": "<f4"},
-    }
-    meta = {
-        "format": FORMAT_VERSION,
-        "env_id": "synthetic",
-        "keys": keys,
-        "episodes": {"train": len(lengths)},
-    }
-    write_metadata(root, meta)
-    return Dataset(root)
+    episodes = (
+        {
+            OBS: (rng.normal(size=(T + 1, 6, 5)) * 3 + 10).astype(dtype),
+            ACHIEVED: rng.uniform(size=(T + 1, 2)),
+            "actions": rng.uniform(-1, 1, (T, 3)).astype(np.float32),
+        }
+        for T in lengths
+    )
+    return write_dataset(root, episodes, {"env_id": "synthetic"})
 
 
 def near(achieved, goal, info):

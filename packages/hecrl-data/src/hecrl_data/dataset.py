@@ -18,14 +18,14 @@ import hashlib
 import json
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
 from hecrl_data.envs import make_env
-from hecrl_data.episode_file import FORMAT_VERSION, DatasetError, EpisodeFile, fsync_directory
+from hecrl_data.episode_file import FORMAT_VERSION, DatasetError, EpisodeFile, fsync_directory, write_episode
 
 METADATA_FILE = "metadata.json"
 EPISODE_DIR = "episodes"
@@ -46,6 +46,35 @@ def write_metadata(root: Path, metadata: dict) -> None:
         os.fsync(f.fileno())
     os.replace(tmp, path)
     fsync_directory(path.parent)
+
+
+def write_dataset(
+    root: Path, episodes: Iterable[dict[str, np.ndarray]], metadata: dict, split: str = "train"
+) -> Dataset:
+    """A dataset directory from episode arrays (synthetic data, tests, conversions).
+
+    Each episode (key -> array: T + 1 frames of every ``observations/...`` key, T of the others) is
+    written atomically as episode 0, 1, ... of ``split``; then ``metadata`` (at least ``env_id``) plus the
+    format, the keys' frame shapes and dtypes, and the episode and transition counts.
+    """
+    root = Path(root)
+    (root / EPISODE_DIR).mkdir(parents=True, exist_ok=True)
+    keys, count, transitions = {}, 0, 0
+    for index, arrays in enumerate(episodes):
+        write_episode(episode_path(root, split, index), arrays)
+        keys = {key: {"shape": list(v.shape[1:]), "dtype": v.dtype.str} for key, v in arrays.items()}
+        count, transitions = index + 1, transitions + len(arrays["actions"])
+    write_metadata(
+        root,
+        {
+            "format": FORMAT_VERSION,
+            **metadata,
+            "keys": keys,
+            "episodes": {split: count},
+            "transitions": {split: transitions},
+        },
+    )
+    return Dataset(root)
 
 
 class Dataset:
