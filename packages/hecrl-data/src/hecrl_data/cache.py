@@ -21,7 +21,6 @@ is read-only, under a ``cache_dir`` given by the user.
 from __future__ import annotations
 
 import errno
-import fcntl
 import hashlib
 import json
 import mmap
@@ -144,13 +143,14 @@ class _locked:
         self.lock = path.with_name(f".{path.name}.lock")
 
     def __enter__(self):
+        import fcntl  # POSIX only: imported here so that the rest of hecrl-data imports anywhere
+
         self.fd = os.open(self.lock, os.O_RDWR | os.O_CREAT, 0o644)
         fcntl.flock(self.fd, fcntl.LOCK_EX)
         return self
 
     def __exit__(self, *exc):
-        fcntl.flock(self.fd, fcntl.LOCK_UN)
-        os.close(self.fd)
+        os.close(self.fd)  # closing the descriptor releases the lock
 
 
 def _frame_layout(dataset: Dataset, key: str) -> tuple[tuple[int, ...], np.dtype]:

@@ -62,7 +62,7 @@ class FrameStore:
         self._trim = mapped > resident_limit
         self._limit = resident_limit
         self._batches = 0
-        self._baseline = _shared_bytes() if self._trim else 0
+        self._baseline = (_shared_bytes() or 0) if self._trim else 0
 
     def stats(self, key: str) -> FeatureStats:
         """Per-feature statistics of ``key`` (one chunk per episode: identical in RAM and memmap)."""
@@ -79,16 +79,20 @@ class FrameStore:
         self._batches += 1
         if self._batches % CHECK_EVERY:
             return
-        if _shared_bytes() - self._baseline > self._limit:
+        shared = _shared_bytes()
+        if shared is None or shared - self._baseline > self._limit:  # without /proc: at every look
             for cached in self._mappings:
                 cached.release()
-            self._baseline = _shared_bytes()
+            self._baseline = _shared_bytes() or 0
 
 
-def _shared_bytes() -> int:
-    """File-backed resident bytes of this process (``/proc/self/statm``'s third field)."""
-    with open("/proc/self/statm", "rb") as f:
-        return int(f.read().split()[2]) * PAGE
+def _shared_bytes() -> int | None:
+    """File-backed resident bytes of this process (``/proc/self/statm``'s third field; None without /proc)."""
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            return int(f.read().split()[2]) * PAGE
+    except FileNotFoundError:
+        return None
 
 
 def stored_bytes(dataset: Dataset, keys: list[str], split: str) -> int:
