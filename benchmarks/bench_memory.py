@@ -19,19 +19,19 @@ For each dataset, one at a time (each is deleted before the next is written):
    from the library's dotted keys, ``Trainer(config).run()``), batch 512, until the 200th update, where
    its first evaluation would start. Peak RSS is the kernel's ``VmHWM`` of that process; the benchmark
    also samples ``RssAnon`` (the process's own memory) and ``RssFile`` (mapped file pages: the memmap
-   cache, libraries) every 20 ms. With ``data.storage=memmap`` and ``data.storage=ram`` (RAM only where
-   the keys fit comfortably: 1.5 x their size + 4 GB within the available memory). Updates/s is over
-   the 200 updates.
+   cache, the libraries) every 20 ms. Three ways: ``data.storage=memmap``; memmap with
+   ``data.resident_limit_gb=1`` (only where the cache is larger than that); ``data.storage=ram`` (only
+   where the keys fit comfortably: 1.5 x their size + 4 GB within the available memory). Updates/s is
+   over the 200 updates.
 3. Sampler speed: batches of 512 per second of ``GoalConditionedSampler`` (the WindowSampler is not
-   measured) on the RAM store against the memmap store, in one process, taking turns
-   of 50 batches; the ratio is the median of per-turn ratios (target >= 0.7 while the cache fits in the
-   page cache).
+   measured) from each of those stores, in one process, taking turns of 50 batches; the ratio memmap /
+   RAM is the median of per-turn ratios (target >= 0.7 while the cache fits in the page cache).
 
 Every layout trains GCIQL (the paper's MLPs, on the flattened frames): the data path, which is what is
 measured, is the same for every agent but EC-Diffuser, and the entity agents' updates are too slow on a
-shared 2-core CPU for 18 runs. The memory slope is a least-squares line through the three sizes of one
-layout (MB per million frames).
-Datasets go to ``--data-dir`` (default /work/bench-data, outside the repository) and are removed.
+shared 2-core CPU for this many runs. The memory slope is a least-squares line through the sizes of one
+layout (MB per million frames). Datasets go to ``--data-dir`` (default /work/bench-data, outside the
+repository) and are removed.
 
     .venv/bin/python benchmarks/bench_memory.py          # full run (~1 h), appends to docs/benchmarks.md
     .venv/bin/python benchmarks/bench_memory.py --quick  # 10k and 20k frames, 10 updates, never appends
@@ -58,6 +58,7 @@ BATCH = 512
 UPDATES = 200
 TURN = 50
 TURNS = 8
+CAP_GB = 1.0  # the resident_limit_gb of the capped memmap runs
 ACHIEVED = (9,)
 ACTIONS = (5,)
 POOL = 8  # random episodes the synthetic episodes are rolled copies of
@@ -141,24 +142,24 @@ class _Done(Exception):
     """Raised where the run's first evaluation would start: the updates to measure are done."""
 
 
-def child_train(dataset: str, out: str, layout: str, storage: str, updates: str) -> dict:
+def child_train(dataset: str, out: str, storage: str, cap_gb: str, updates: str) -> dict:
     from hecrl_agents.config import build_config
     from hecrl_agents.malloc import tune_malloc
     from hecrl_agents.train import Trainer
 
     tune_malloc()
-    spec = LAYOUTS[layout]
     updates = int(updates)
     config = build_config(
         overrides=[
             f"dataset={dataset}",
             f"out={out}",
-            f"agent={spec.agent}",
+            "agent=gciql",
             f"steps={updates}",
             f"eval_every={updates}",
             f"log_every={max(1, updates // 2)}",
             f"batch_size={BATCH}",
             f"data.storage={storage}",
+            f"data.resident_limit_gb={cap_gb}",
         ]
     )
     started = time.perf_counter()
@@ -191,59 +192,47 @@ def child_train(dataset: str, out: str, layout: str, storage: str, updates: str)
     }
 
 
-def child_sampler(dataset: str) -> dict:
+def child_sampler(dataset: str, kinds: str, cap_gb: str) -> dict:
+    """Batches/s from each store of ``kinds`` (ram, memmap, capped), in turns; and memmap / RAM per turn."""
     import hecrl_envs  # noqa: F401  (the reward function's env)
     from hecrl_data.dataset import Dataset
     from hecrl_data.sampler import GoalConditionedSampler, SamplerConfig
 
     ds = Dataset(dataset)
-    mapped = GoalConditionedSampler(ds, SamplerConfig(batch_size=BATCH), seed=0, storage="memmap")
-    ram = GoalConditionedSampler(
-        ds, SamplerConfig(batch_size=BATCH), seed=0, storage="ram", reward_fn=mapped.reward_fn
-    )
-    rates = {"ram": [], "memmap": []}
-    for sampler in (ram, mapped):  # warm-up: first touches of the arrays' pages
+    settings = {
+        "ram": ("ram", None),
+        "memmap": ("memmap", None),
+        "capped": ("memmap", int(float(cap_gb) * 1e9)),
+    }
+    samplers, reward = {}, None
+    for kind in kinds.split(","):
+        storage, limit = settings[kind]
+        samplers[kind] = GoalConditionedSampler(
+            ds,
+            SamplerConfig(batch_size=BATCH),
+            seed=0,
+            storage=storage,
+            resident_limit=limit,
+            reward_fn=reward,
+        )
+        reward = samplers[kind].reward_fn
+    rates = {kind: [] for kind in samplers}
+    for sampler in samplers.values():  # warm-up: first touches of the arrays' pages
         for _ in range(TURN):
             sampler.sample()
     for _ in range(TURNS):
-        for name, sampler in (("ram", ram), ("memmap", mapped)):
+        for kind, sampler in samplers.items():
             started = time.perf_counter()
             for _ in range(TURN):
                 sampler.sample()
-            rates[name].append(TURN / (time.perf_counter() - started))
-    ratios = np.array(rates["memmap"]) / np.array(rates["ram"])
-    return {
-        "ram": float(np.median(rates["ram"])),
-        "memmap": float(np.median(rates["memmap"])),
-        "ratio": float(np.median(ratios)),
-    }
+            rates[kind].append(TURN / (time.perf_counter() - started))
+    out = {kind: float(np.median(r)) for kind, r in rates.items()}
+    if "ram" in rates:
+        out["ratio"] = float(np.median(np.array(rates["memmap"]) / np.array(rates["ram"])))
+    return out
 
 
-def child_sampler_memmap_only(dataset: str) -> dict:
-    import hecrl_envs  # noqa: F401
-    from hecrl_data.dataset import Dataset
-    from hecrl_data.sampler import GoalConditionedSampler, SamplerConfig
-
-    mapped = GoalConditionedSampler(
-        Dataset(dataset), SamplerConfig(batch_size=BATCH), seed=0, storage="memmap"
-    )
-    for _ in range(TURN):
-        mapped.sample()
-    rates = []
-    for _ in range(TURNS):
-        started = time.perf_counter()
-        for _ in range(TURN):
-            mapped.sample()
-        rates.append(TURN / (time.perf_counter() - started))
-    return {"memmap": float(np.median(rates))}
-
-
-CHILDREN = {
-    "build": child_build,
-    "train": child_train,
-    "sampler": child_sampler,
-    "sampler-memmap": child_sampler_memmap_only,
-}
+CHILDREN = {"build": child_build, "train": child_train, "sampler": child_sampler}
 
 
 # ----- measuring a child -----
@@ -307,6 +296,50 @@ def slope(points: list[tuple[int, float]]) -> float:
     return float(np.polyfit(x, y, 1)[0]) if len(points) > 1 else float("nan")
 
 
+def rss(run: dict | None) -> str:
+    return f"{gb(run['hwm'])} ({gb(run['peak_anon'])} / {gb(run['peak_file'])})" if run else "-"
+
+
+def table(rows: list[dict], cap_gb: float) -> str:
+    lines = [
+        "| layout | frames | on disk GB | cache GB | cache build s | reopen s | peak RSS GB (anon / file): "
+        f"memmap | memmap, cap {cap_gb:g} GB | RAM | updates/s memmap / capped / RAM "
+        "| sampler batches/s memmap / capped / RAM | memmap / RAM |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        runs, speed = r["runs"], r["speed"]
+        ups = " / ".join(
+            f"{runs[k]['updates_per_s']:.1f}" if runs.get(k) else "-" for k in ("memmap", "capped", "ram")
+        )
+        bps = " / ".join(f"{speed[k]:.0f}" if k in speed else "-" for k in ("memmap", "capped", "ram"))
+        layout = LAYOUTS[r["layout"]]
+        ratio = f"{speed['ratio']:.2f}" if "ratio" in speed else "-"
+        lines.append(
+            f"| {r['layout']} {layout.shape} {layout.dtype} | {r['frames']:,} | {gb(r['disk'])} "
+            f"| {gb(r['cache_bytes'])} | {r['build_s']:.1f} | {r['reopen_s']:.1f} "
+            f"| {rss(runs.get('memmap'))} | {rss(runs.get('capped'))} | {rss(runs.get('ram'))} "
+            f"| {ups} | {bps} | {ratio} |"
+        )
+    return "\n".join(lines)
+
+
+def slopes(rows: list[dict]) -> list[str]:
+    out = []
+    for name in dict.fromkeys(r["layout"] for r in rows):
+        mine = [r for r in rows if r["layout"] == name]
+        parts = []
+        for label, kind, field in (
+            ("memmap peak RSS", "memmap", "hwm"),
+            ("memmap anonymous", "memmap", "peak_anon"),
+            ("RAM peak RSS", "ram", "hwm"),
+        ):
+            points = [(r["frames"], r["runs"][kind][field]) for r in mine if r["runs"].get(kind)]
+            parts.append(f"{label} {slope(points):.0f}")
+        out.append(f"- {name}, MB per million frames: " + ", ".join(parts))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument("--quick", action="store_true", help="small sizes; never appends")
@@ -326,11 +359,12 @@ def main() -> None:
 
     sizes = QUICK_SIZES if args.quick else FULL_SIZES
     updates = str(QUICK_UPDATES if args.quick else UPDATES)
+    cap = CAP_GB * 1e-3 if args.quick else CAP_GB  # quick: a cap the small caches exceed
     base = Path(args.data_dir) / "bench_memory"
     if base.exists():
         shutil.rmtree(base)
     started = time.perf_counter()
-    rows, points = [], {}
+    rows = []
     for name in args.layouts.split(","):
         layout = LAYOUTS[name]
         for frames in sizes:
@@ -338,49 +372,28 @@ def main() -> None:
             print(f"{name} {frames} frames: writing ...", flush=True)
             written = synthetic_dataset(root / "data", layout, frames)
             build = run_child("build", str(root / "data"))
-            mapped = run_child("train", str(root / "data"), str(root / "run-memmap"), name, "memmap", updates)
-            fits = 1.5 * build["cache_bytes"] + 4e9 < available_bytes()
-            ram = (
-                run_child("train", str(root / "data"), str(root / "run-ram"), name, "ram", updates)
-                if fits
-                else None
-            )
-            speed = run_child("sampler" if fits else "sampler-memmap", str(root / "data"))
-            points.setdefault(name, []).append((written["frames"], mapped["hwm"], mapped["peak_anon"]))
-            row = {"layout": name, **written, **build, "memmap": mapped, "ram": ram, "speed": speed}
+            kinds = ["memmap"]
+            if build["cache_bytes"] > cap * 1e9:
+                kinds.append("capped")
+            if 1.5 * build["cache_bytes"] + 4e9 < available_bytes():
+                kinds.append("ram")
+            runs = {}
+            for kind in kinds:
+                storage, limit = (
+                    ("ram", "none") if kind == "ram" else ("memmap", str(cap) if kind == "capped" else "none")
+                )
+                runs[kind] = run_child(
+                    "train", str(root / "data"), str(root / f"run-{kind}"), storage, limit, updates
+                )
+            speed = run_child("sampler", str(root / "data"), ",".join(kinds), str(cap))
+            row = {"layout": name, **written, **build, "runs": runs, "speed": speed}
             rows.append(row)
             print(json.dumps(row), flush=True)
             shutil.rmtree(root)
     shutil.rmtree(base, ignore_errors=True)
     elapsed = time.perf_counter() - started
 
-    header = (
-        "| layout | frames | on disk GB | cache GB | cache build s | reopen s "
-        "| peak RSS memmap GB (anon / file) | peak RSS RAM GB (anon / file) "
-        "| updates/s memmap / RAM | sampler batches/s memmap / RAM | ratio |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|\n"
-    )
-    lines = []
-    for r in rows:
-        m, ram, s = r["memmap"], r["ram"], r["speed"]
-        ram_rss = (
-            f"{gb(ram['hwm'])} ({gb(ram['peak_anon'])} / {gb(ram['peak_file'])})" if ram else "does not fit"
-        )
-        ram_ups = f"{ram['updates_per_s']:.1f}" if ram else "-"
-        ram_bps = f"{s['ram']:.0f}" if "ram" in s else "-"
-        ratio = f"{s['ratio']:.2f}" if "ratio" in s else "-"
-        lines.append(
-            f"| {r['layout']} {LAYOUTS[r['layout']].shape} {LAYOUTS[r['layout']].dtype} | {r['frames']:,} "
-            f"| {gb(r['disk'])} | {gb(r['cache_bytes'])} | {r['build_s']:.1f} | {r['reopen_s']:.1f} "
-            f"| {gb(m['hwm'])} ({gb(m['peak_anon'])} / {gb(m['peak_file'])}) | {ram_rss} "
-            f"| {m['updates_per_s']:.1f} / {ram_ups} | {s['memmap']:.0f} / {ram_bps} | {ratio} |"
-        )
-    slopes = [
-        f"- memmap peak RSS slope, {name}: {slope([(f, h) for f, h, _ in p]):.0f} MB per million frames "
-        f"(anonymous memory: {slope([(f, a) for f, _, a in p]):.0f} MB per million frames)"
-        for name, p in points.items()
-    ]
-    body = header + "\n".join(lines) + "\n\n" + "\n".join(slopes) + "\n"
+    body = table(rows, cap) + "\n\n" + "\n".join(slopes(rows)) + "\n"
     print(body)
     if args.quick:
         print("(quick run: not appended)")

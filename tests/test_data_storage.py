@@ -147,13 +147,19 @@ def test_batches_stay_identical_when_mappings_are_released(latents, monkeypatch)
     )
     assert_same_batches(ram, mapped, batches=3 * storage.CHECK_EVERY)
     assert len(released) == 3 * len(SAMPLED)  # each mapping, every CHECK_EVERY batches
-    small = GoalConditionedSampler(
-        latents, SamplerConfig(batch_size=16), seed=3, storage="memmap", reward_fn=near
-    )
     released.clear()
-    for _ in range(2 * storage.CHECK_EVERY):
-        small.sample()
-    assert released == []  # caches within the limit are never released
+    for limit in (None, 10**9):  # no cap, or a cache within the cap: never released
+        small = GoalConditionedSampler(
+            latents,
+            SamplerConfig(batch_size=16),
+            seed=3,
+            storage="memmap",
+            reward_fn=near,
+            resident_limit=limit,
+        )
+        for _ in range(2 * storage.CHECK_EVERY):
+            small.sample()
+    assert released == []
 
 
 def test_auto_storage_by_size(latents, monkeypatch):

@@ -50,6 +50,9 @@ class DataConfig:
     bounded memory) or auto (memmap when the sampled keys exceed 1 GiB)."""
     cache_dir: str | None = None
     """Directory for the memmap cache when the dataset directory is read-only; None = DATASET/memmap-cache."""
+    resident_limit_gb: float | None = None
+    """memmap: cap on the cache pages the process keeps mapped (they count in its RSS), in GB; None = no cap
+    (the kernel reclaims them under pressure). Sampling slows down on caches much larger than the cap."""
 
 
 @dataclass

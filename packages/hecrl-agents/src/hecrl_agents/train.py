@@ -164,7 +164,9 @@ class Trainer:
         self.device = resolve_device(config.device)
         self.out = Path(config.out)
         self.dataset = Dataset(config.dataset)
-        storage = {"storage": config.data.storage, "cache_dir": config.data.cache_dir}
+        data = config.data
+        limit = None if data.resident_limit_gb is None else int(data.resident_limit_gb * 1e9)
+        storage = {"storage": data.storage, "cache_dir": data.cache_dir, "resident_limit": limit}
         if config.agent == "ec-diffuser":
             self.sampler = WindowSampler(
                 self.dataset, config.ecd.horizon, batch_size=config.batch_size, seed=config.seed, **storage

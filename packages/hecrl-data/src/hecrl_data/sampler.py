@@ -32,7 +32,7 @@ import numpy as np
 from hecrl_data.dataset import Dataset
 from hecrl_data.episode_file import DatasetError
 from hecrl_data.pool import EpisodePool
-from hecrl_data.storage import RESIDENT_LIMIT, open_store
+from hecrl_data.storage import open_store
 
 
 @dataclass
@@ -105,7 +105,7 @@ class GoalConditionedSampler:
         reward_fn=None,
         storage: str = "auto",
         cache_dir: str | None = None,
-        resident_limit: int = RESIDENT_LIMIT,
+        resident_limit: int | None = None,
     ):
         """``in_memory``: observations from the store (default for float frames) or from a pool of
         decompressed episodes (default for images). ``storage``, ``cache_dir``, ``resident_limit``: where

@@ -5,11 +5,13 @@ A ``FrameStore`` holds, for a few keys of one split, all frames episode after ep
 same order, so a sampler draws bit-identical batches from either: only memory use and start-up differ.
 
 - ``ram``: the keys are decompressed into memory at start (the peak is the arrays plus one episode).
-- ``memmap``: the keys are memory-mapped from flat cache files, built once per dataset. The process
-  holds only the pages it touches, and those are the page cache's: shared between runs on the same
-  dataset and given back by the kernel under memory pressure. On caches larger than
-  ``resident_limit`` the store also drops its own page mappings whenever they add up to that much, so
-  the process's resident size stays bounded whatever the dataset's size.
+- ``memmap``: the keys are memory-mapped from flat cache files, built once per dataset. The process's
+  own (anonymous) memory does not grow with the dataset: the frames are page-cache pages, shared
+  between runs on the same dataset and reclaimed by the kernel under memory pressure. They count in the
+  process's RSS while mapped, though (as ``RssFile``), up to the cache's size. ``resident_limit`` caps
+  that too: the store drops its page mappings whenever they add up to that many bytes (the pages stay
+  cached), for schedulers that police RSS. The cap costs speed when the cache is much larger than it,
+  since most reads then fault their page in again (``bench_memory.py``: about 5x slower sampling).
 - ``auto``: memmap when the keys take more than ``AUTO_MEMMAP_BYTES``, else RAM.
 """
 
@@ -26,8 +28,7 @@ from hecrl_data.stats import FeatureStats, array_stats
 
 STORAGES = ("auto", "ram", "memmap")
 AUTO_MEMMAP_BYTES = 1 << 30
-RESIDENT_LIMIT = 1 << 30
-CHECK_EVERY = 4  # batches between two looks at the resident size (memmap caches over the limit only)
+CHECK_EVERY = 4  # batches between two looks at the resident size (memmap caches over a resident_limit only)
 PAGE = 4096
 
 
@@ -47,7 +48,7 @@ class FrameStore:
         storage: str,
         stats: dict[str, FeatureStats] | None = None,
         mappings: list | None = None,
-        resident_limit: int = RESIDENT_LIMIT,
+        resident_limit: int | None = None,
     ):
         self.arrays = arrays
         self.episodes = episodes
@@ -59,7 +60,7 @@ class FrameStore:
         self._stats = dict(stats or {})
         self._mappings = mappings or []
         mapped = sum(len(m.mapping) for m in self._mappings)
-        self._trim = mapped > resident_limit
+        self._trim = resident_limit is not None and mapped > resident_limit
         self._limit = resident_limit
         self._batches = 0
         self._baseline = (_shared_bytes() or 0) if self._trim else 0
@@ -73,7 +74,7 @@ class FrameStore:
         return self._stats[key]
 
     def batch_done(self) -> None:
-        """Called after each batch: keeps the mapped pages under ``resident_limit`` (large caches only)."""
+        """Called after each batch: keeps the mapped pages under ``resident_limit`` (if one is set)."""
         if not self._trim:
             return
         self._batches += 1
@@ -115,13 +116,14 @@ def open_store(
     split: str = "train",
     storage: str = "auto",
     cache_dir: str | Path | None = None,
-    resident_limit: int = RESIDENT_LIMIT,
+    resident_limit: int | None = None,
     cache_option: str = "cache_dir",
 ) -> FrameStore:
     """The ``keys`` of ``split`` in RAM or memory-mapped (``storage``: auto, ram or memmap).
 
     ``cache_dir``: where memmap caches go when the dataset directory is read-only (default: inside the
-    dataset, ``DIR/memmap-cache``). ``cache_option`` names that option in error messages.
+    dataset, ``DIR/memmap-cache``); ``resident_limit``: bytes of mapped cache pages the process may hold
+    (None: no cap); ``cache_option`` names the cache_dir option in error messages.
     """
     if storage not in STORAGES:
         raise ValueError(f"storage={storage!r} is not one of {STORAGES}")

@@ -20,7 +20,7 @@ import numpy as np
 
 from hecrl_data.dataset import Dataset
 from hecrl_data.episode_file import DatasetError
-from hecrl_data.storage import RESIDENT_LIMIT, open_store
+from hecrl_data.storage import open_store
 
 
 class WindowSampler:
@@ -36,7 +36,7 @@ class WindowSampler:
         observation_key: str = "observations/observation",
         storage: str = "auto",
         cache_dir: str | None = None,
-        resident_limit: int = RESIDENT_LIMIT,
+        resident_limit: int | None = None,
     ):
         """``storage``, ``cache_dir``, ``resident_limit``: see ``hecrl_data.storage.open_store``."""
         if horizon < 2:
