@@ -208,8 +208,10 @@ def test_read_only_dataset_needs_a_cache_dir(tmp_path, monkeypatch):
                 return mkdir(self, *args, **kwargs)
 
             monkeypatch.setattr(Path, "mkdir", read_only)
-        with pytest.raises(DatasetError, match=r"read-only; pass data.cache_dir=DIR, a writable directory"):
-            open_store(dataset, SAMPLED, storage="memmap", cache_option="data.cache_dir")
+        with pytest.raises(
+            DatasetError, match=r"read-only; pass cache_dir=DIR \(hecrl-train: data.cache_dir="
+        ):
+            open_store(dataset, SAMPLED, storage="memmap")
         store = open_store(dataset, SAMPLED, storage="memmap", cache_dir=tmp_path / "cache")
         assert cache_file(dataset, folder=cache.cache_folder(dataset, tmp_path / "cache")).is_file()
         assert not (dataset.root / cache.CACHE_FOLDER).exists()

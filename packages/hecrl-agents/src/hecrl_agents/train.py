@@ -97,15 +97,15 @@ def build_agent(config: TrainConfig, dataset: Dataset, device: torch.device, sto
             f"agent={config.agent} needs entity observations (M, F); {dataset.root} has {spec['shape']}"
         )
 
-    def stats(key: str):
+    def key_stats(key: str):
         if store is not None and key in store.arrays:
             return store.stats(key)
         return dataset_stats(dataset, key, "train")
 
     if config.agent == "ec-diffuser":
-        stats = window_limits(stats(OBS_KEY), stats("actions"))
+        stats = window_limits(key_stats(OBS_KEY), key_stats("actions"))
     else:
-        stats = ObsNormalizer.from_stats(stats(OBS_KEY))
+        stats = ObsNormalizer.from_stats(key_stats(OBS_KEY))
     action_dim = dataset.keys()["actions"]["shape"][0]
     return make_agent(config, tuple(spec["shape"]), action_dim, stats, seed=config.seed).to(device)
 

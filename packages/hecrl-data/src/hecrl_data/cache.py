@@ -98,7 +98,6 @@ def open_cached_key(
     folder: Path,
     fingerprint: str | None = None,
     verify: bool = True,
-    cache_option: str = "cache_dir",
 ) -> CachedKey:
     """The cache file of ``key``, built (or rebuilt) first if it is missing, stale or damaged."""
     fingerprint = fingerprint or dataset.fingerprint(split)
@@ -107,7 +106,7 @@ def open_cached_key(
         return _open(path, dataset, split, key, fingerprint, verify)
     except StaleCache as first:
         reason = first
-    _prepare_folder(path.parent, dataset, cache_option)
+    _prepare_folder(path.parent, dataset)
     with _locked(path):
         try:  # another process may have built it while we waited for the lock
             return _open(path, dataset, split, key, fingerprint, verify)
@@ -119,7 +118,7 @@ def open_cached_key(
     return _open(path, dataset, split, key, fingerprint, verify=False)
 
 
-def _prepare_folder(folder: Path, dataset: Dataset, cache_option: str) -> None:
+def _prepare_folder(folder: Path, dataset: Dataset) -> None:
     """Create ``folder`` and check that files can be written in it, or say how to put the cache elsewhere."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -129,10 +128,13 @@ def _prepare_folder(folder: Path, dataset: Dataset, cache_option: str) -> None:
     except OSError as error:
         if error.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
             raise
+        where = (
+            "the dataset directory is read-only" if folder.is_relative_to(dataset.root) else "it is read-only"
+        )
         raise DatasetError(
-            f"cannot write the memmap cache of {dataset.root} in {folder} ({error.strerror}): the dataset "
-            f"directory is read-only; pass {cache_option}=DIR, a writable directory for the cache, "
-            "or load the data into RAM instead (storage='ram')"
+            f"cannot write the memmap cache of {dataset.root} in {folder} ({error.strerror}): {where}; pass "
+            "cache_dir=DIR (hecrl-train: data.cache_dir=DIR), a writable directory for the cache, or load "
+            "the data into RAM instead (storage='ram', data.storage=ram)"
         ) from error
 
 

@@ -117,13 +117,12 @@ def open_store(
     storage: str = "auto",
     cache_dir: str | Path | None = None,
     resident_limit: int | None = None,
-    cache_option: str = "cache_dir",
 ) -> FrameStore:
     """The ``keys`` of ``split`` in RAM or memory-mapped (``storage``: auto, ram or memmap).
 
     ``cache_dir``: where memmap caches go when the dataset directory is read-only (default: inside the
     dataset, ``DIR/memmap-cache``); ``resident_limit``: bytes of mapped cache pages the process may hold
-    (None: no cap); ``cache_option`` names the cache_dir option in error messages.
+    (None: no cap).
     """
     if storage not in STORAGES:
         raise ValueError(f"storage={storage!r} is not one of {STORAGES}")
@@ -139,9 +138,7 @@ def open_store(
         return FrameStore(arrays, np.array(dataset.episodes(split)), transitions, "ram")
     folder = cache_folder(dataset, cache_dir)
     fingerprint = dataset.fingerprint(split)
-    cached = {
-        k: open_cached_key(dataset, split, k, folder, fingerprint, cache_option=cache_option) for k in keys
-    }
+    cached = {k: open_cached_key(dataset, split, k, folder, fingerprint) for k in keys}
     first = cached[keys[0]]
     for c in cached.values():
         if not (
