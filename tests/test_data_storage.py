@@ -209,7 +209,7 @@ def test_read_only_dataset_needs_a_cache_dir(tmp_path, monkeypatch):
 
             monkeypatch.setattr(Path, "mkdir", read_only)
         with pytest.raises(
-            DatasetError, match=r"read-only; pass cache_dir=DIR \(hecrl-train: data.cache_dir="
+            DatasetError, match=r"read-only; pass cache_dir=DIR \(hecrl-train: --data.cache-dir DIR"
         ):
             open_store(dataset, SAMPLED, storage="memmap")
         store = open_store(dataset, SAMPLED, storage="memmap", cache_dir=tmp_path / "cache")

@@ -133,8 +133,8 @@ def _prepare_folder(folder: Path, dataset: Dataset) -> None:
         )
         raise DatasetError(
             f"cannot write the memmap cache of {dataset.root} in {folder} ({error.strerror}): {where}; pass "
-            "cache_dir=DIR (hecrl-train: data.cache_dir=DIR), a writable directory for the cache, or load "
-            "the data into RAM instead (storage='ram', data.storage=ram)"
+            "cache_dir=DIR (hecrl-train: --data.cache-dir DIR), a writable directory for the cache, or load "
+            "the data into RAM instead (storage='ram', hecrl-train: --data.storage ram)"
         ) from error
 
 

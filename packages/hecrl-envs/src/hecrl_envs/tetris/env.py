@@ -29,15 +29,21 @@ import numpy as np
 import pymunk
 from gymnasium import spaces
 
+from hecrl_envs.goal_env import GoalEnv
+from hecrl_envs.tetris.collector import ConstrainedRandomPolicy
 from hecrl_envs.tetris.shapes import NAMES, SHAPES, Shape
+from hecrl_envs.tetris.world import (
+    ACTION_SCALE,
+    AGENT_RADIUS,
+    DT,
+    KP,
+    KV,
+    SUBSTEPS,
+    WALL_CORNERS,
+    WALL_RADIUS,
+    WORLD,
+)
 
-WORLD = 512.0
-AGENT_RADIUS = 15.0
-ACTION_SCALE = 100.0
-KP, KV = 100.0, 20.0
-SUBSTEPS, DT = 10, 0.01
-WALL_CORNERS = ((5, 5), (506, 5), (506, 506), (5, 506))
-WALL_RADIUS = 2.0
 SUCCESS_COVERAGE = 0.85
 METRIC_SIZE = 128  # coverage and Chamfer grid (the reference's 128 px images)
 CHAMFER_NORMALISER = 41.0  # the reference's: the mean Chamfer of random 3-object start/goal pairs
@@ -138,8 +144,11 @@ def chamfer(now: list[np.ndarray], goal_distances: list[np.ndarray], goal: list[
     return float(np.mean(total) / CHAMFER_NORMALISER)
 
 
-class PushTetrisEnv(gym.Env):
-    """Push 1-7 distinct Tetris blocks to their goal poses; see the module docstring."""
+class PushTetrisEnv(GoalEnv):
+    """Push 1-7 distinct Tetris blocks to their goal poses; see the module docstring.
+
+    A ``GoalEnv``: ``reset`` calls ``super().reset``, where GoalEnv checks the Dict observation space.
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -302,9 +311,11 @@ class PushTetrisEnv(gym.Env):
         return cov.mean(axis=-1) - 1.0
 
     def compute_terminated(self, achieved_goal, desired_goal, info=None):
+        """Vectorised: all False, as in step (episodes run to their time limit)."""
         return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
 
     def compute_truncated(self, achieved_goal, desired_goal, info=None):
+        """Vectorised: all False, as in step (the TimeLimit wrapper truncates)."""
         return np.zeros(np.shape(achieved_goal)[:-1], dtype=bool)
 
     def _info(self, moved: bool) -> dict:
@@ -383,6 +394,4 @@ class PushTetrisEnv(gym.Env):
 
     def scripted_policy(self, rng: np.random.Generator | int | None = None, **settings):
         """The reference's "constrained random" data-collection policy for this env."""
-        from hecrl_envs.tetris.collector import ConstrainedRandomPolicy
-
         return ConstrainedRandomPolicy(self, rng, **settings)
