@@ -58,6 +58,20 @@ class EvalConfig:
 
 
 @dataclass
+class DataConfig:
+    """Where the sampler keeps the dataset's arrays; the batches are the same either way."""
+
+    storage: Literal["auto", "ram", "memmap"] = "auto"
+    """ram (decompressed into memory), memmap (a flat cache file, built once per dataset and memory-mapped:
+    bounded memory) or auto (memmap when the sampled keys exceed 1 GiB)."""
+    cache_dir: str | None = None
+    """Directory for the memmap cache when the dataset directory is read-only; None = DATASET/memmap-cache."""
+    resident_limit_gb: float | None = None
+    """memmap: cap on the cache pages the process keeps mapped (they count in its RSS), in GB; None = no cap
+    (the kernel reclaims them under pressure). Sampling slows down on caches much larger than the cap."""
+
+
+@dataclass
 class TrainConfig:
     """One offline training run of a goal-conditioned agent on a hecrl-data dataset."""
 
@@ -95,6 +109,8 @@ class TrainConfig:
     """EC-Diffuser hyperparameters."""
     eval: EvalConfig = field(default_factory=EvalConfig)
     """Evaluation settings."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """Dataset storage while training (RAM or memory-mapped)."""
 
 
 # The paper's hyperparameters per (environment, agent): only what differs from the defaults above.

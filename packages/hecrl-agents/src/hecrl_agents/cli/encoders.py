@@ -106,6 +106,7 @@ def encode(argv: list[str]) -> None:
         precision=config.precision,
         batch_size=config.batch_size,
         allow_other_env=config.allow_other_env,
+        storage_dtype=config.storage_dtype,
     )
     summary = dataset.summary()
     print(json.dumps({k: summary[k] for k in ("path", "env_id", "episodes_present", "keys")}, indent=2))

@@ -102,6 +102,8 @@ class EncodeConfig:
     """Images per encoder call."""
     allow_other_env: bool = False
     """Encode with an encoder trained on another env's images (normally an error)."""
+    storage_dtype: Literal["float32", "float16"] = "float32"
+    """Stored latent dtype: float32, or float16 (half the disk and memory); recorded; batches are float32."""
 
 
 _REF_EPOCH_DLP = {"ppp-cube": 2_500 * 400 // 32, "scene": 333 * 400 // 32, "push-tetris": 833 * 400 // 32}
