@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from report import append_section, machine_info  # benchmarks/report.py
 
+from hecrl_agents.compiled import compile_agent
 from hecrl_agents.iql import GCIQL, HIQL, IQLConfig
 from hecrl_agents.normalizer import ObsNormalizer
-from hecrl_agents.train import compile_networks
 
 SHAPE, ACTIONS, BATCH = (4, 13), 5, 512
 
@@ -47,7 +47,7 @@ def make(cls, precision: str, compiled: bool):
         SHAPE, ACTIONS, ObsNormalizer(np.zeros(SHAPE[-1]), np.ones(SHAPE[-1])), IQLConfig(precision=precision)
     )
     if compiled:
-        compile_networks(agent)
+        compile_agent(agent)
     return agent
 
 

@@ -175,13 +175,3 @@ def test_hecrl_agents_never_imports_hecrl_envs():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "False"
-
-
-def test_compiled_networks_keep_checkpoint_keys():
-    from hecrl_agents.train import compile_networks
-
-    agent = make(GCIQL)
-    keys = list(agent.state_dict())
-    compile_networks(agent)  # wraps forwards only; nothing runs, so nothing compiles here
-    assert list(agent.state_dict()) == keys
-    make(GCIQL, seed=3).load_checkpoint(agent.checkpoint())

@@ -60,8 +60,9 @@ class TrainConfig:
     """Seeds the networks and the batch sampler."""
     device: str = "cpu"
     """cpu or cuda."""
-    compile: bool = False
-    """Wrap the networks with torch.compile."""
+    compile: str = "auto"
+    """torch.compile the losses: on, off (plain eager), or auto (on for runs of at least
+    hecrl_agents.compiled.AUTO_MIN_UPDATES updates, where compiling pays for itself; off for shorter)."""
     log_every: int = 1000
     """TensorBoard scalars every this many updates."""
     eval_every: int = 50_000

@@ -139,7 +139,8 @@ class DiffuserConfig:
 
 
 class SubgoalDenoiser(nn.Module):
-    """epsilon-hat(x_t, t) for x_t (B, 3, M, F): slot 0 the state, 1 the noisy subgoal, 2 the goal."""
+    """epsilon-hat(x_t, t) of the subgoal slot, (B, M, F), for x_t (B, 3, M, F): slot 0 the state, 1 the
+    noisy subgoal, 2 the goal (the clean state and goal slots have nothing to predict: not decoded)."""
 
     def __init__(self, feature_dim: int, config: DiffuserConfig, views: int = 1):
         super().__init__()
@@ -168,7 +169,7 @@ class SubgoalDenoiser(nn.Module):
         tokens = tokens + self.entity_embedding[None, None, :, None] + tau[:, None, None, None]
         tokens = tokens.view(b, slots, m, d) + self.slot_embedding[None, :, None]
         out = self.transformer(tokens.view(b, slots * m, d), tau[:, None])
-        return self.decode(out).view(b, slots, m, f)
+        return self.decode(out.view(b, slots, m, d)[:, 1])  # only the subgoal slot's epsilon is used
 
 
 class SubgoalDiffuser(nn.Module):
@@ -191,19 +192,32 @@ class SubgoalDiffuser(nn.Module):
         """Mean |epsilon-hat - epsilon| over the subgoal slot (the state and goal slots are clean inputs,
         so there is nothing to predict there; the reference's loss adds a constant for them)."""
         self._check(s, g)
+        return self.loss_given_noise(s, subgoal, g, *self.draw_noise(subgoal, generator))
+
+    def draw_noise(self, subgoal: torch.Tensor, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The random inputs of one ``loss``: steps t (B,) and epsilon, drawn outside any compiled code."""
+        t = torch.randint(0, self.schedule.steps, (len(subgoal),), device=subgoal.device, generator=generator)
+        return t, torch.randn(subgoal.shape, device=subgoal.device, generator=generator)
+
+    def loss_given_noise(self, s, subgoal, g, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """``loss`` with its random inputs given: a pure function (what torch.compile wraps)."""
         sch = self.schedule
-        t = torch.randint(0, sch.steps, (len(s),), device=s.device, generator=generator)
-        noise = torch.randn(subgoal.shape, device=s.device, generator=generator)
         noisy = sch.sqrt_abar[t, None, None] * subgoal + sch.sqrt_one_minus_abar[t, None, None] * noise
-        eps = self.denoiser(torch.stack([s, noisy, g], dim=1), t)[:, 1]
+        eps = self.denoiser(torch.stack([s, noisy, g], dim=1), t)
         return (eps.float() - noise).abs().mean()
 
     @torch.no_grad()
-    def sample(self, s: torch.Tensor, g: torch.Tensor, num_samples: int, generator=None) -> torch.Tensor:
-        """``num_samples`` subgoal candidates per row of (s, g): (B, N, M, F), one batched reverse chain."""
+    def sample(
+        self, s: torch.Tensor, g: torch.Tensor, num_samples: int, generator=None, denoise=None
+    ) -> torch.Tensor:
+        """``num_samples`` subgoal candidates per row of (s, g): (B, N, M, F), one batched reverse chain.
+
+        ``denoise(x_t, t)``: the denoiser to call (default: ``self.denoiser``; the agent passes a compiled
+        one)."""
         self._check(s, g)
         if num_samples < 1:
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+        denoise = self.denoiser if denoise is None else denoise
         sch = self.schedule
         b, m, f = s.shape
         s = s.repeat_interleave(num_samples, dim=0)
@@ -211,7 +225,7 @@ class SubgoalDiffuser(nn.Module):
         x = torch.randn((b * num_samples, m, f), device=s.device, generator=generator)
         for step in reversed(range(sch.steps)):
             t = torch.full((1,), step, device=s.device, dtype=torch.long)  # one step for all rows
-            eps = self.denoiser(torch.stack([s, x, g], dim=1), t)[:, 1].float()
+            eps = denoise(torch.stack([s, x, g], dim=1), t).float()
             x0 = sch.sqrt_recip_abar[step] * x - sch.sqrt_recip_abar_minus_one[step] * eps
             x = sch.posterior_mean_coef_x0[step] * x0 + sch.posterior_mean_coef_xt[step] * x
             if step > 0:

@@ -23,7 +23,7 @@ import torch
 
 from hecrl_agents.diffusion import DiffuserConfig, SubgoalDiffuser
 from hecrl_agents.eit import EITActor, EITConfig, EITSubgoalActor, EITTwinQ, EITValue
-from hecrl_agents.iql import FUSED_ADAM, GCIQL, IQLConfig, _step
+from hecrl_agents.iql import FUSED_ADAM, GCIQL, IQLConfig, _step, to_floats
 from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_agents.subgoals import chamfer_distance, select_subgoals
 
@@ -161,25 +161,42 @@ class ECSGIQL(ECIQL):
                 del self.optimizers[name]
 
     # ----- training -----
+    @property
+    def LOSSES(self) -> tuple[str, ...]:  # noqa: N802 (the class attribute of GCIQL, per config here)
+        agent = GCIQL.LOSSES if self.sgiql.train_agent else ()
+        return (*agent, "diffusion" if self.sgiql.generator == "diffusion" else "awr")
+
     def update(self, batch: dict) -> dict[str, float]:
         if self.sgiql.train_agent:
             return super().update(batch)  # V, Q, pi, then _extra_update (the subgoal model), then Polyak
-        return self._extra_update(self._batch(batch))
+        return to_floats(self._extra_update(self._batch(batch)))
 
-    def _extra_update(self, b: dict) -> dict[str, float]:
-        cfg = self.config
+    def _extra_update(self, b: dict) -> dict[str, torch.Tensor]:
         s, g, sub = b["observations"], b["policy_goals"], b["subgoals"]
         model = self.subgoal_model
         if self.sgiql.generator == "diffusion":
-            with self.autocast():
-                loss = model.loss(s, sub, g, generator=self.noise_generator(s.device))
-            norm = _step(self.optimizers["subgoal_model"], loss, model.parameters(), cfg.grad_clip)
-            return {"diffuser/loss": float(loss.detach()), "diffuser/grad_norm": norm}
+            model._check(s, g)
+            t, noise = model.draw_noise(sub, self.noise_generator(s.device))
+            loss, stats = self.losses["diffusion"](s, sub, g, t, noise)
+            prefix = "diffuser"
+        else:
+            loss, stats = self.losses["awr"](s, g, sub)
+            prefix = "goal_actor"
+        norm = _step(self.optimizers["subgoal_model"], loss, model.parameters(), self.config.grad_clip)
+        return {**stats, f"{prefix}/grad_norm": norm}
+
+    def _diffusion_loss(self, s, sub, g, t, noise):
+        with self.autocast():
+            loss = self.subgoal_model.loss_given_noise(s, sub, g, t, noise)
+        return loss, {"diffuser/loss": loss.detach()}
+
+    def _awr_loss(self, s, g, sub):
+        cfg = self.config
         with self.autocast():
             with torch.no_grad():
-                advantage = self.value(sub, g) - self.value(s, g)
+                advantage = self.value(sub, g).float() - self.value(s, g).float()
                 weight = torch.clamp(torch.exp(cfg.awr_beta * advantage), max=cfg.awr_max_weight)
-            pred = model(s, g).float()
+            pred = self.subgoal_model(s, g).float()
         if self.sgiql.awr_loss == "chamfer":
             per_sample = chamfer_distance(pred, sub, self.eit.views)
             loss = (weight / cfg.awr_max_weight * per_sample).mean()
@@ -187,12 +204,7 @@ class ECSGIQL(ECIQL):
             loss = weight.mean() * (pred - sub).square().mean()  # the reference's (B,1) x (B,) broadcast
         else:
             loss = (weight * (pred - sub).square().mean(dim=(1, 2))).mean()
-        norm = _step(self.optimizers["subgoal_model"], loss, model.parameters(), cfg.grad_clip)
-        return {
-            "goal_actor/loss": float(loss.detach()),
-            "goal_actor/weight_mean": float(weight.detach().mean()),
-            "goal_actor/grad_norm": norm,
-        }
+        return loss, {"goal_actor/loss": loss.detach(), "goal_actor/weight_mean": weight.mean()}
 
     def noise_generator(self, device: torch.device) -> torch.Generator:
         """The seeded generator of the diffuser's training noise (saved in checkpoints: exact resume)."""
@@ -227,13 +239,13 @@ class ECSGIQL(ECIQL):
         if self._sample_generator is None or self._sample_generator.device != s.device:
             self._sample_generator = torch.Generator(s.device).manual_seed(cfg.sample_seed)
         n = cfg.num_samples
-        with self.autocast():
-            candidates = self.subgoal_model.sample(s, g, n, generator=self._sample_generator).float()
-            if n == 1 and not cfg.use_filter:
-                return candidates[:, 0], {"index": torch.zeros(len(s), dtype=torch.long, device=s.device)}
-            flat = candidates.flatten(0, 1)  # (R N, M, F)
-            s_rep, g_rep = s.repeat_interleave(n, dim=0), g.repeat_interleave(n, dim=0)
-            values = self.value(torch.cat([flat, s_rep, s]), torch.cat([g_rep, flat, g])).float()
+        fns = self.sampling
+        candidates = self.subgoal_model.sample(s, g, n, self._sample_generator, denoise=fns["denoise"])
+        if n == 1 and not cfg.use_filter:
+            return candidates[:, 0], {"index": torch.zeros(len(s), dtype=torch.long, device=s.device)}
+        flat = candidates.flatten(0, 1)  # (R N, M, F)
+        s_rep, g_rep = s.repeat_interleave(n, dim=0), g.repeat_interleave(n, dim=0)
+        values = fns["values"](torch.cat([flat, s_rep, s]), torch.cat([g_rep, flat, g]))
         r = len(s)
         goal_values = values[: r * n].view(r, n)
         reach_values = values[r * n : 2 * r * n].view(r, n)
@@ -250,6 +262,19 @@ class ECSGIQL(ECIQL):
         )
         info.update(goal_values=goal_values, reach_values=reach_values, direct_values=direct_values)
         return chosen, info
+
+    @property
+    def sampling(self) -> dict:
+        """The two networks subgoal selection calls, plain or compiled (``hecrl_agents.compiled``)."""
+        return self.__dict__.get("_compiled_sampling") or {"denoise": self._denoise, "values": self._values}
+
+    def _denoise(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        with self.autocast():
+            return self.subgoal_model.denoiser(x, t).float()
+
+    def _values(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        with self.autocast():
+            return self.value(s, g).float()
 
     @torch.no_grad()
     def act(self, observation, goal) -> np.ndarray:

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from hecrl_agents.diffusion import AdaLNTransformer, CosineSchedule, sinusoidal_embedding
-from hecrl_agents.iql import FUSED_ADAM
+from hecrl_agents.iql import FUSED_ADAM, to_floats
 
 OBS_KEY = "observations/observation"
 _SAMPLE_SEED_OFFSET = 7919  # test-time noise stream differs from the training one of the same seed
@@ -266,11 +266,33 @@ class ECDiffuser(nn.Module):
                 f"batch of observations {tuple(x_ent.shape)} and actions {tuple(x_act.shape)}; expected "
                 f"(B, {cfg.horizon}, M, {self.feature_dim}) and (B, {cfg.horizon}, {self.action_dim})"
             )
-        state, goal = x_ent[:, 0], x_ent[:, -1]
-        sch, gen = self.schedule, self._generator("train")
-        t = torch.randint(0, sch.steps, (b,), device=self.device, generator=gen)
+        gen = self._generator("train")
+        t = torch.randint(0, self.schedule.steps, (b,), device=self.device, generator=gen)
         noise_act = torch.randn(x_act.shape, device=self.device, generator=gen)
         noise_ent = torch.randn(x_ent.shape, device=self.device, generator=gen)
+        loss, stats = self.losses["denoiser"](x_act, x_ent, t, noise_act, noise_ent)
+
+        opt = self.optimizers["denoiser"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grads = [p.grad for p in self.denoiser.parameters() if p.grad is not None]
+        stats["grad_norm"] = torch.nn.utils.get_total_norm(grads)
+        opt.step()
+        self._ema_step()
+        return to_floats(stats)
+
+    LOSSES = ("denoiser",)
+
+    @property
+    def losses(self) -> dict:
+        """name -> loss function; the plain method unless ``hecrl_agents.compiled.compile_agent`` ran."""
+        return self.__dict__.get("_compiled_losses") or {"denoiser": self._denoiser_loss}
+
+    def _denoiser_loss(self, x_act, x_ent, t, noise_act, noise_ent):
+        """The weighted L1 x0 loss of one batch given its random inputs (a pure function)."""
+        cfg, sch = self.config, self.schedule
+        b, h, m, f = x_ent.shape
+        state, goal = x_ent[:, 0], x_ent[:, -1]
         keep, mix = sch.sqrt_abar[t], sch.sqrt_one_minus_abar[t]
         noisy_act = keep[:, None, None] * x_act + mix[:, None, None] * noise_act
         noisy_ent = keep[:, None, None, None] * x_ent + mix[:, None, None, None] * noise_ent
@@ -282,20 +304,9 @@ class ECDiffuser(nn.Module):
         err_ent = (pred_ent - x_ent).abs()
         weighted_act = err_act.sum() + (cfg.action_weight - 1.0) * err_act[:, 0].sum()
         loss = (weighted_act + err_ent.sum()) / (b * h * (self.action_dim + m * f))
-
-        opt = self.optimizers["denoiser"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        grads = [p.grad for p in self.denoiser.parameters() if p.grad is not None]
-        grad_norm = float(torch.nn.utils.get_total_norm(grads))
-        opt.step()
-        self._ema_step()
-        return {
-            "loss": float(loss.detach()),
-            "loss/action0_l1": float(err_act[:, 0].detach().mean()),
-            "loss/entities_l1": float(err_ent[:, 1:-1].detach().mean()) if h > 2 else 0.0,
-            "grad_norm": grad_norm,
-        }
+        stats = {"loss": loss.detach(), "loss/action0_l1": err_act[:, 0].detach().mean()}
+        stats["loss/entities_l1"] = err_ent[:, 1:-1].detach().mean() if h > 2 else loss.new_zeros(())
+        return loss, stats
 
     @torch.no_grad()
     def _ema_step(self) -> None:

@@ -24,7 +24,8 @@ from torch import nn
 from hecrl_agents.networks import Float32Linear
 
 EXPLICIT_PARTICLE_FEATURES = 6  # DLP: x, y, scale_x, scale_y, depth, transparency
-SMALL_ATTENTION = 64  # queries x keys up to which EntityAttention avoids the fused kernel
+SMALL_ATTENTION = 64  # queries x keys up to which EntityAttention avoids the fused kernel (eager)
+SMALL_ATTENTION_COMPILED = 256  # the same under torch.compile (products summed per head)
 PACK = 4  # samples packed into one sequence for the fused kernel (see EntityAttention)
 
 
@@ -55,10 +56,15 @@ def _init_block_linears(module: nn.Module) -> None:
 class EntityAttention(nn.Module):
     """Multi-head attention without biases; queries from x, keys and values from ``context``.
 
-    With few tokens (queries x keys <= ``SMALL_ATTENTION``, e.g. 4 entities) the scores of all heads are
-    one elementwise product and a matmul with a fixed 0/1 head-sum matrix, faster on CPU than the fused
-    kernel, whose per-(sample, head) overhead dominates at head width 8. Larger sets use the fused kernel
-    in float32 (its bfloat16 CPU path is slower at these sizes). benchmarks/bench_attention.py measures."""
+    Eager: with few tokens (queries x keys <= ``SMALL_ATTENTION``, e.g. 4 entities) the scores of all
+    heads are one elementwise product and a matmul with a fixed 0/1 head-sum matrix, faster on CPU than
+    the fused kernel, whose per-(sample, head) overhead dominates at head width 8. Larger sets use the
+    fused kernel in float32 (its bfloat16 CPU path is slower at these sizes).
+    Compiled training (torch.compile with gradients): sets up to ``SMALL_ATTENTION_COMPILED`` pairs (the
+    Subgoal Diffuser's 12 tokens too) are products summed within each head, which inductor fuses with
+    their backward into a few reductions (about 10% faster than the fused kernel for the diffuser's
+    update; slower than it without gradients, so compiled sampling keeps the eager rules).
+    benchmarks/bench_attention.py measures the eager choices."""
 
     def __init__(self, dim: int, heads: int):
         super().__init__()
@@ -77,6 +83,11 @@ class EntityAttention(nn.Module):
         m, h = context.shape[1], self.heads
         q = self.q(x)
         k, v = self.kv(context).chunk(2, dim=-1)
+        if torch.compiler.is_compiling() and torch.is_grad_enabled() and n * m <= SMALL_ATTENTION_COMPILED:
+            c = d // h
+            scores = (q.view(b, n, 1, h, c) * k.view(b, 1, m, h, c)).sum(-1) * c**-0.5  # (B, N, M, heads)
+            weights = torch.softmax(scores.float(), dim=2).to(v.dtype)
+            return self.out((weights[..., None] * v.view(b, 1, m, h, c)).sum(2).view(b, n, d))
         if n * m <= SMALL_ATTENTION:
             g = self.head_sum.to(q.dtype)
             scores = ((q[:, :, None] * k[:, None]) @ g) * (d // h) ** -0.5  # (B, N, M, heads)
@@ -87,14 +98,17 @@ class EntityAttention(nn.Module):
         pack = next(g for g in (PACK, 2, 1) if b % g == 0) if n == m and n * PACK <= 64 else 1
         with torch.autocast(x.device.type, enabled=False):
             q, k, v = (z.float().reshape(b // pack, -1, h, d // h).transpose(1, 2) for z in (q, k, v))
-            mask = _block_diagonal(n, pack, x.device) if pack > 1 else None
+            block = _make_block_diagonal if torch.compiler.is_compiling() else _block_diagonal
+            mask = block(n, pack, x.device) if pack > 1 else None
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(b, n, d)
         return self.out(y)
 
 
-@functools.cache
-def _block_diagonal(tokens: int, blocks: int, device: torch.device) -> torch.Tensor:
+def _make_block_diagonal(tokens: int, blocks: int, device: torch.device) -> torch.Tensor:
     return torch.block_diag(*[torch.ones(tokens, tokens, dtype=torch.bool)] * blocks).to(device)
+
+
+_block_diagonal = functools.cache(_make_block_diagonal)  # eager: made once per size (a traced graph: inline)
 
 
 class EITBlock(nn.Module):

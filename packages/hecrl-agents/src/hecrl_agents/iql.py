@@ -64,12 +64,19 @@ class IQLConfig:
     """HIQL, test time: after this many subgoals the agent heads for the goal itself."""
 
 
-def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float) -> float:
+def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float) -> torch.Tensor:
+    """Backward, clip and step; returns the gradient norm as a tensor (no host sync: read it later)."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(params, clip)
     optimizer.step()
-    return float(norm)
+    return norm.detach()
+
+
+def to_floats(stats: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Scalar tensors -> floats with one device transfer (one sync per update on CUDA)."""
+    values = torch.stack([v.detach().float().reshape(()) for v in stats.values()]).tolist()
+    return dict(zip(stats, values, strict=True))
 
 
 class GCIQL(nn.Module):
@@ -142,65 +149,96 @@ class GCIQL(nn.Module):
         return out
 
     # ----- losses -----
+    # Each loss is a pure function of tensors (no optimiser step, no RNG): ``self.losses`` holds them,
+    # plain or wrapped by torch.compile (``hecrl_agents.compiled``); ``update`` steps the optimisers.
+    LOSSES = ("value", "critic", "actor")
+
     def update(self, batch: dict) -> dict[str, float]:
         """One gradient step of every network on a sampler batch; returns scalar diagnostics."""
         cfg = self.config
         b = self._batch(batch)
         s, a, g_v = b["observations"], b["actions"], b["value_goals"]
-        metrics = {}
+        losses = self.losses
+        stats: dict[str, torch.Tensor] = {}
 
-        with self.autocast():
-            with torch.no_grad():
-                target_q = self.target_critic(s, a, g_v).min(dim=0).values
-            v = self.value(s, g_v)
-            u = target_q - v
-            value_loss = (torch.abs(cfg.expectile - (u < 0).float()) * u.square()).mean()
-        metrics["value/grad_norm"] = _step(
+        value_loss, out = losses["value"](s, a, g_v)
+        stats["value/grad_norm"] = _step(
             self.optimizers["value"], value_loss, self.value.parameters(), cfg.grad_clip
         )
-        metrics.update(
-            {
-                "value/loss": float(value_loss.detach()),
-                "value/mean": float(v.detach().mean()),
-                "value/min": float(v.detach().min()),
-                "value/max": float(v.detach().max()),
-            }
-        )
+        stats.update(out)
 
-        with self.autocast():  # a new autocast region: V's half-precision weight cache must not be stale
-            with torch.no_grad():
-                next_v = self.value(b["next_observations"], g_v)
-                y = torch.clamp(
-                    b["rewards"] + cfg.discount * b["masks"] * next_v, -1.0 / (1.0 - cfg.discount), 0.0
-                )
-            q = self.critic(s, a, g_v)
-            critic_loss = (q - y).square().mean(dim=1).sum()
-        metrics["critic/grad_norm"] = _step(
+        critic_loss, out = losses["critic"](s, a, g_v, b["next_observations"], b["rewards"], b["masks"])
+        stats["critic/grad_norm"] = _step(
             self.optimizers["critic"], critic_loss, self.critic.parameters(), cfg.grad_clip
         )
-        metrics.update(
-            {
-                "critic/loss": float(critic_loss.detach()),
-                "critic/q_mean": float(q.detach().mean()),
-                "critic/target_mean": float(y.detach().mean()),
-            }
-        )
+        stats.update(out)
 
         actor_goal = b["subgoals"] if self.hierarchical else b["policy_goals"]
-        with self.autocast():
-            actor_loss, actor_metrics = self._actor_loss(s, a, actor_goal)
-        metrics["actor/grad_norm"] = _step(
+        self.critic.requires_grad_(False)  # Q1 is a fixed critic for the actor's loss
+        try:
+            actor_loss, out = losses["actor"](s, a, actor_goal)
+        finally:
+            self.critic.requires_grad_(True)
+        stats["actor/grad_norm"] = _step(
             self.optimizers["actor"], actor_loss, self.actor.parameters(), cfg.grad_clip
         )
-        metrics.update(actor_metrics)
+        stats.update(out)
 
-        metrics.update(self._extra_update(b))
+        stats.update(self._extra_update(b))
 
         with torch.no_grad():
             rate = cfg.target_update_rate
-            for target, online in zip(self.target_critic.parameters(), self.critic.parameters(), strict=True):
-                target.mul_(1.0 - rate).add_(online, alpha=rate)
-        return metrics
+            targets, online = list(self.target_critic.parameters()), list(self.critic.parameters())
+            torch._foreach_mul_(targets, 1.0 - rate)
+            torch._foreach_add_(targets, online, alpha=rate)
+        return to_floats(stats)
+
+    @property
+    def losses(self) -> dict:
+        """name -> loss function; the plain methods unless ``hecrl_agents.compiled.compile_agent`` ran."""
+        compiled = self.__dict__.get("_compiled_losses")
+        if compiled is not None:
+            return compiled
+        return {name: getattr(self, f"_{name.replace('-', '_')}_loss") for name in self.LOSSES}
+
+    def _value_loss(self, s, a, g_v):
+        """Expectile regression of V(s, g_v) toward min of the target critics."""
+        with self.autocast():
+            with torch.no_grad():
+                target_q = self.target_critic(s, a, g_v).min(dim=0).values
+            v = self.value(s, g_v).float()
+        u = target_q.float() - v
+        loss = (torch.abs(self.config.expectile - (u < 0).float()) * u.square()).mean()
+        v = v.detach()
+        stats = {"value/loss": loss.detach(), "value/mean": v.mean(), "value/min": v.min()}
+        return loss, {**stats, "value/max": v.max()}
+
+    def _critic_loss(self, s, a, g_v, next_s, rewards, masks):
+        """Both critics toward clip(r + gamma * mask * V(s', g_v)), V just updated; the sum of the MSEs."""
+        cfg = self.config
+        with self.autocast():  # a new autocast region: V's half-precision weight cache must not be stale
+            with torch.no_grad():
+                next_v = self.value(next_s, g_v).float()
+                y = torch.clamp(rewards + cfg.discount * masks * next_v, -1.0 / (1.0 - cfg.discount), 0.0)
+            q = self.critic(s, a, g_v).float()
+        loss = (q - y).square().mean(dim=1).sum()
+        return loss, {
+            "critic/loss": loss.detach(),
+            "critic/q_mean": q.detach().mean(),
+            "critic/target_mean": y.mean(),
+        }
+
+    def _actor_loss(self, s, a, goal):
+        """DDPG+BC against the frozen Q1 (the caller freezes the critic's parameters)."""
+        with self.autocast():
+            pi = self.actor(s, goal)
+            q = self.critic.q1(s, pi, goal).float()
+        pi = pi.float()
+        q_term = -q.mean() / (q.abs().mean().detach() + 1e-6)
+        bc = (pi - a).square().mean()
+        loss = q_term + self.config.alpha * bc
+        stats = {"actor/loss": loss.detach(), "actor/q_term": q_term.detach(), "actor/bc_mse": bc.detach()}
+        return loss, stats
 
     def autocast(self):
         """bfloat16 matmuls (``precision="bfloat16"``: about 1.8x faster on CPUs with AMX, and on GPUs);
@@ -208,21 +246,7 @@ class GCIQL(nn.Module):
         device = self.normalizer.mean.device.type
         return torch.autocast(device, dtype=torch.bfloat16, enabled=self.config.precision == "bfloat16")
 
-    def _actor_loss(self, s, a, goal):
-        pi = self.actor(s, goal)
-        self.critic.requires_grad_(False)  # Q1 is a fixed critic for this loss
-        q = self.critic.q1(s, pi, goal)
-        self.critic.requires_grad_(True)
-        q_term = -q.mean() / (q.abs().mean().detach() + 1e-6)
-        bc = (pi - a).square().mean()
-        loss = q_term + self.config.alpha * bc
-        return loss, {
-            "actor/loss": float(loss.detach()),
-            "actor/q_term": float(q_term.detach()),
-            "actor/bc_mse": float(bc.detach()),
-        }
-
-    def _extra_update(self, b: dict) -> dict[str, float]:
+    def _extra_update(self, b: dict) -> dict[str, torch.Tensor]:
         return {}
 
     # ----- acting -----
@@ -295,24 +319,28 @@ class HIQL(GCIQL):
             self.goal_actor.parameters(), lr=lr, fused=FUSED_ADAM
         )
 
-    def _extra_update(self, b: dict) -> dict[str, float]:
+    LOSSES = (*GCIQL.LOSSES, "goal_actor")
+
+    def _extra_update(self, b: dict) -> dict[str, torch.Tensor]:
+        loss, stats = self.losses["goal_actor"](b["observations"], b["policy_goals"], b["subgoals"])
+        stats["goal_actor/grad_norm"] = _step(
+            self.optimizers["goal_actor"], loss, self.goal_actor.parameters(), self.config.grad_clip
+        )
+        return stats
+
+    def _goal_actor_loss(self, s, g, sub):
+        """AWR: the subgoal regression weighted by min(exp(beta * (V(sub, g) - V(s, g))), max)."""
         cfg = self.config
-        s, g, sub = b["observations"], b["policy_goals"], b["subgoals"]
         with self.autocast():
             with torch.no_grad():
-                advantage = self.value(sub, g) - self.value(s, g)
+                advantage = self.value(sub, g).float() - self.value(s, g).float()
                 weight = torch.clamp(torch.exp(cfg.awr_beta * advantage), max=cfg.awr_max_weight)
-            per_sample = (self.goal_actor(s, g) - sub).square().mean(dim=-1)
+            per_sample = (self.goal_actor(s, g).float() - sub).square().mean(dim=-1)
         if cfg.awr_reference_broadcast:
             loss = weight.mean() * per_sample.mean()  # what the reference's (B,1) x (B,) broadcast computes
         else:
             loss = (weight * per_sample).mean()
-        norm = _step(self.optimizers["goal_actor"], loss, self.goal_actor.parameters(), cfg.grad_clip)
-        return {
-            "goal_actor/loss": float(loss.detach()),
-            "goal_actor/weight_mean": float(weight.detach().mean()),
-            "goal_actor/grad_norm": norm,
-        }
+        return loss, {"goal_actor/loss": loss.detach(), "goal_actor/weight_mean": weight.mean()}
 
     @torch.no_grad()
     def act(self, observation, goal) -> np.ndarray:

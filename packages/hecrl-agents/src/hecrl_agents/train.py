@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from hecrl_agents.compiled import compile_agent, should_compile
 from hecrl_agents.config import (
     AGENTS,
     ENTITY_AGENTS,
@@ -120,13 +121,6 @@ def load_agent(path: str | Path, device: str = "cpu"):
     return agent.to(resolve_device(device)).eval(), checkpoint
 
 
-def compile_networks(agent) -> None:
-    """torch.compile every MLP's forward in place (module names, hence checkpoint keys, are unchanged)."""
-    for module in agent.modules():
-        if isinstance(module, torch.nn.Sequential):
-            module.forward = torch.compile(module.forward)
-
-
 # EC-SGIQL settings that only shape test-time subgoal selection: free to change when a run resumes.
 TEST_TIME_SGIQL = (
     "num_samples",
@@ -163,8 +157,11 @@ class Trainer:
             sampler_config = SamplerConfig(batch_size=config.batch_size, subgoal_steps=config.subgoal_steps)
             self.sampler = GoalConditionedSampler(self.dataset, sampler_config, seed=config.seed)
         self.agent = build_agent(config, self.dataset, self.device)
-        if config.compile:
-            compile_networks(self.agent)
+        try:
+            should_compile(config.compile, config.steps)  # checks the value before any work
+        except ValueError as error:
+            raise ConfigError(str(error)) from error
+        self.compiled = False
         self.step = 0
         self.best_success = -1.0
         self.history: list[dict] = []
@@ -233,12 +230,15 @@ class Trainer:
         cfg = self.config
         self.out.mkdir(parents=True, exist_ok=True)
         resumed = self.try_resume()
+        if should_compile(cfg.compile, cfg.steps - self.step):
+            compile_agent(self.agent)  # compiles at the first update (minutes on a CPU; then faster)
+            self.compiled = True
         (self.out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
         writer = SummaryWriter(str(self.out / "tensorboard"))
         bar = tqdm(
             total=cfg.steps,
             initial=self.step,
-            desc=f"{cfg.agent} {'(resumed) ' if resumed else ''}",
+            desc=f"{cfg.agent} {'(resumed) ' if resumed else ''}{'(compiled) ' if self.compiled else ''}",
             unit="update",
             dynamic_ncols=True,
         )
