@@ -21,14 +21,15 @@ from report import append_section, machine_info  # benchmarks/report.py
 
 from hecrl_agents.compiled import compile_agent
 from hecrl_agents.iql import GCIQL, HIQL, IQLConfig
+from hecrl_agents.malloc import tune_malloc
 from hecrl_agents.normalizer import ObsNormalizer
 
 SHAPE, ACTIONS, BATCH = (4, 13), 5, 512
 
 
-def batch(rng: np.random.Generator) -> dict:
+def batch(rng: np.random.Generator, size: int = BATCH) -> dict:
     def obs():
-        return rng.normal(size=(BATCH, *SHAPE)).astype(np.float32)
+        return rng.normal(size=(size, *SHAPE)).astype(np.float32)
 
     return {
         "observations": obs(),
@@ -36,9 +37,9 @@ def batch(rng: np.random.Generator) -> dict:
         "value_goals": obs(),
         "policy_goals": obs(),
         "subgoals": obs(),
-        "actions": rng.uniform(-1, 1, (BATCH, ACTIONS)).astype(np.float32),
-        "rewards": -(rng.uniform(size=BATCH) < 0.9).astype(np.float32),
-        "masks": np.ones(BATCH, np.float32),
+        "actions": rng.uniform(-1, 1, (size, ACTIONS)).astype(np.float32),
+        "rewards": -(rng.uniform(size=size) < 0.9).astype(np.float32),
+        "masks": np.ones(size, np.float32),
     }
 
 
@@ -51,38 +52,44 @@ def make(cls, precision: str, compiled: bool):
     return agent
 
 
-def time_updates(agent, batches: list[dict], warmup: int) -> tuple[float, float]:
-    t0 = time.perf_counter()
-    for b in batches[:warmup]:
-        agent.update(b)
-    warm = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for b in batches[warmup:]:
-        agent.update(b)
-    return (time.perf_counter() - t0) / (len(batches) - warmup), warm
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--updates", type=int, default=40, help="timed updates per setting")
     parser.add_argument("--quick", action="store_true", help="10 updates, eager only, print only")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    tune_malloc()
     n = 10 if args.quick else args.updates
     rng = np.random.default_rng(0)
     batches = [batch(rng) for _ in range(8)]
     settings = [(c, p, False) for c in (GCIQL, HIQL) for p in ("float32", "bfloat16")]
     if not args.quick:
         settings += [(c, "bfloat16", True) for c in (GCIQL, HIQL)] + [(GCIQL, "float32", True)]
+    agents = {setting: make(*setting) for setting in settings}
+    warm = {}
+    for setting, agent in agents.items():  # compiled agents compile here
+        t0 = time.perf_counter()
+        for b in batches[:3]:
+            agent.update(b)
+        warm[setting] = time.perf_counter() - t0
+    times = {setting: [] for setting in settings}
+    rounds = max(1, n // 5)
+    for r in range(rounds):  # interleaved rounds of 5 updates: a change of load hits every setting alike
+        for setting, agent in agents.items():
+            t0 = time.perf_counter()
+            for k in range(5):
+                agent.update(batches[(5 * r + k) % len(batches)])
+            times[setting].append((time.perf_counter() - t0) / 5)
     results = {}
-    for cls, precision, compiled in settings:
-        agent = make(cls, precision, compiled)
-        work = [batches[i % len(batches)] for i in range(n + (3 if compiled else 2))]
-        seconds, warm = time_updates(agent, work, warmup=3 if compiled else 2)
-        results[(cls.__name__, precision, compiled)] = (seconds, warm)
+    for (cls, precision, compiled), values in times.items():
+        seconds = sorted(values)[len(values) // 2]
+        results[(cls.__name__, precision, compiled)] = (seconds, warm[(cls, precision, compiled)])
         label = f"{cls.__name__:6s} {precision:9s} compile={compiled!s:5s}"
-        print(f"{label} {seconds * 1e3:7.1f} ms/update (warm-up {warm:.1f} s)")
+        first = warm[(cls, precision, compiled)]
+        print(f"{label} {seconds * 1e3:7.1f} ms/update (first 3 updates {first:.1f} s)")
     rows = [
         "| agent | precision | torch.compile | ms / update | updates / s | vs our float32 eager "
         "| vs reference 88 ms |",
@@ -98,8 +105,10 @@ def main() -> None:
     print(table)
     if not args.quick:
         extra = (
-            f"batch {BATCH}, observations {SHAPE}, 4 x 512 MLPs; {n} timed updates per row; "
-            f"{torch.get_num_threads()} torch threads",
+            f"batch {BATCH}, observations {SHAPE}, 4 x 512 MLPs; medians of {max(1, n // 5)} interleaved "
+            f"rounds of 5 updates per row; {torch.get_num_threads()} torch threads",
+            "torch.compile = hecrl_agents.compiled.compile_agent (every loss compiled; compile time "
+            "excluded: bench_compile.py)",
             "the reference figure (88 ms, eager float32 GCIQL on this CPU) is quoted by the issue, "
             "not measured here",
         )

@@ -26,6 +26,7 @@ from bench_agents import ACTIONS, BATCH, SHAPE, batch  # the same random PPP-Cub
 from report import append_section, machine_info  # benchmarks/report.py
 from torch.utils.flop_counter import FlopCounterMode
 
+from hecrl_agents.compiled import compile_agent
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL, SGIQLConfig
 from hecrl_agents.iql import IQLConfig
 from hecrl_agents.malloc import tune_malloc
@@ -46,13 +47,18 @@ def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t0)
 
 
-def timed(fn, reps: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    t0 = time.perf_counter()
+def interleaved(fns: dict, reps: int, warmup: int = 2) -> dict[str, float]:
+    """Median seconds per call of each function, timed in alternation (load changes hit all alike)."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times = {name: [] for name in fns}
     for _ in range(reps):
-        fn()
-    return (time.perf_counter() - t0) / reps
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: sorted(v)[len(v) // 2] for name, v in times.items()}
 
 
 def flops(fn) -> int:
@@ -73,8 +79,10 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--reps", type=int, default=10, help="timed repetitions per figure")
-    parser.add_argument("--quick", action="store_true", help="3 repetitions, print only")
+    parser.add_argument("--quick", action="store_true", help="3 repetitions, eager only, print only")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (the targets: 2)")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     tuned = tune_malloc()
     reps = 3 if args.quick else args.reps
     rng = np.random.default_rng(0)
@@ -84,14 +92,22 @@ def main() -> None:
     obs = rng.normal(size=(1, *SHAPE)).astype(np.float32)
 
     rows = []
-    for precision in ("float32", "bfloat16"):
-        cases = {
-            "EC-IQL update": (make(ECIQL, precision), "update"),
-            "EC-SGIQL update": (make(ECSGIQL, precision), "update"),
-            "diffuser update alone": (make(ECSGIQL, precision, train_agent=False), "update"),
-            "subgoal selection": (make(ECSGIQL, precision, num_samples=SAMPLES), "select"),
+    cases = {
+        "EC-IQL update": (ECIQL, {}, "update"),
+        "EC-SGIQL update": (ECSGIQL, {}, "update"),
+        "diffuser update alone": (ECSGIQL, {"train_agent": False}, "update"),
+        "subgoal selection": (ECSGIQL, {"num_samples": SAMPLES}, "select"),
+    }
+    for name, (cls, sgiql, kind) in cases.items():
+        variants = {
+            "float32 eager": make(cls, "float32", **sgiql),
+            "bfloat16 eager": make(cls, "bfloat16", **sgiql),
         }
-        for name, (agent, kind) in cases.items():
+        if not args.quick:
+            variants["bfloat16 compiled"] = make(cls, "bfloat16", **sgiql)
+            compile_agent(variants["bfloat16 compiled"])
+        works = {}
+        for label, agent in variants.items():
             if kind == "update":
                 i = iter(range(10**9))
 
@@ -103,20 +119,31 @@ def main() -> None:
                 def work(agent=agent, s=s):
                     return agent.propose_subgoals(s, s)
 
-            seconds = timed(work, reps)
-            count = flops(work)
+            works[label] = work
+        t0 = time.perf_counter()
+        for work in works.values():  # the compiled one compiles here
+            work()
+        print(f"{name}: first calls {time.perf_counter() - t0:.0f} s", flush=True)
+        seconds = interleaved(works, reps)
+        counts = {p: flops(works[f"{p} eager"]) for p in ("float32", "bfloat16")}  # the same work compiled
+        for label in variants:
+            precision = label.split()[0]
+            count = counts[precision]
             limit = count / rates[precision]
             reference = REFERENCE_MS.get(name)
-            rows.append(
-                (name, precision, seconds * 1e3, count / 1e9, limit * 1e3, seconds / limit, reference)
-            )
+            ms = seconds[label] * 1e3
+            rows.append((name, label, ms, count / 1e9, limit * 1e3, seconds[label] / limit, reference))
             print(
-                f"{name:24s} {precision:9s} {seconds * 1e3:8.1f} ms  {count / 1e9:6.1f} GFLOP  "
-                f"limit {limit * 1e3:6.1f} ms  ({seconds / limit:.1f}x)"
+                f"{name:24s} {label:18s} {ms:8.1f} ms  {count / 1e9:6.1f} GFLOP  "
+                f"limit {limit * 1e3:6.1f} ms  ({seconds[label] / limit:.1f}x)",
+                flush=True,
             )
+        base = seconds["bfloat16 eager"]
+        if "bfloat16 compiled" in seconds:
+            print(f"{name}: compiled / eager bf16 speed-up {base / seconds['bfloat16 compiled']:.2f}x")
 
     table = [
-        "| figure | precision | ms | GFLOP | ms at the matmul limit | / limit | reference ms (quoted) "
+        "| figure | precision, mode | ms | GFLOP | ms at the matmul limit | / limit | reference ms (quoted) "
         "| speed-up vs reference |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -132,7 +159,10 @@ def main() -> None:
     if not args.quick:
         extra = (
             f"batch {BATCH}, entities {SHAPE}, {ACTIONS}-D actions, N = {SAMPLES} candidates, "
-            f"10 denoising steps; {reps} timed repetitions; {torch.get_num_threads()} torch threads",
+            f"10 denoising steps; medians of {reps} interleaved repetitions; "
+            f"{torch.get_num_threads()} torch threads",
+            "compiled = hecrl_agents.compiled.compile_agent (torch.compile of the losses / the selection's "
+            "networks; compile time excluded here, see bench_compile.py)",
             f"matmul limit measured in this run (2048^2): float32 {rates['float32'] / 1e9:.0f} GFLOP/s, "
             f"bfloat16 {rates['bfloat16'] / 1e9:.0f} GFLOP/s",
             "bfloat16 = autocast of the hidden layers; output heads and losses in float32",
