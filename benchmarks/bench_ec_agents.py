@@ -20,11 +20,11 @@ from __future__ import annotations
 import argparse
 import time
 
+import bench_agents
 import numpy as np
 import torch
-from bench_agents import ACTIONS, BATCH, SHAPE, batch  # the same random PPP-Cube-3 state batches
+from bench_agents import ACTIONS, BATCH, SHAPE, batch, flops, matmul_rate  # the same batches, limits
 from report import append_section, machine_info  # benchmarks/report.py
-from torch.utils.flop_counter import FlopCounterMode
 
 from hecrl_agents.compiled import compile_agent
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL, SGIQLConfig
@@ -36,17 +36,6 @@ SAMPLES = 256
 REFERENCE_MS = {"EC-IQL update": 360, "EC-SGIQL update": 640, "subgoal selection": 650}
 
 
-def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
-    """FLOP/s of an n x n matmul: the machine's practical limit for dense work."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    for _ in range(2):
-        a @ b
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    return 2 * n**3 * reps / (time.perf_counter() - t0)
-
-
 def interleaved(fns: dict, reps: int, warmup: int = 2) -> dict[str, float]:
     """Median seconds per call of each function, timed in alternation (load changes hit all alike)."""
     for fn in fns.values():
@@ -55,17 +44,10 @@ def interleaved(fns: dict, reps: int, warmup: int = 2) -> dict[str, float]:
     times = {name: [] for name in fns}
     for _ in range(reps):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = bench_agents.clock()
             fn()
-            times[name].append(time.perf_counter() - t0)
+            times[name].append(bench_agents.clock() - t0)
     return {name: sorted(v)[len(v) // 2] for name, v in times.items()}
-
-
-def flops(fn) -> int:
-    counter = FlopCounterMode(display=False)
-    with counter:
-        fn()
-    return counter.get_total_flops()
 
 
 def make(cls, precision: str, **sgiql):
@@ -81,7 +63,9 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=10, help="timed repetitions per figure")
     parser.add_argument("--quick", action="store_true", help="3 repetitions, eager only, print only")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the targets: 2)")
+    parser.add_argument("--clock", choices=bench_agents.CLOCKS, default="wall", help="cpu: CPU time")
     args = parser.parse_args()
+    bench_agents.set_clock(args.clock, args.threads)
     torch.set_num_threads(args.threads)
     tuned = tune_malloc()
     reps = 3 if args.quick else args.reps
@@ -160,7 +144,7 @@ def main() -> None:
         extra = (
             f"batch {BATCH}, entities {SHAPE}, {ACTIONS}-D actions, N = {SAMPLES} candidates, "
             f"10 denoising steps; medians of {reps} interleaved repetitions; "
-            f"{torch.get_num_threads()} torch threads",
+            f"{torch.get_num_threads()} torch threads; {args.clock} clock",
             "compiled = hecrl_agents.compiled.compile_agent (torch.compile of the losses / the selection's "
             "networks; compile time excluded here, see bench_compile.py)",
             f"matmul limit measured in this run (2048^2): float32 {rates['float32'] / 1e9:.0f} GFLOP/s, "

@@ -105,7 +105,7 @@ class EntityAttention(nn.Module):
 
 
 def _make_block_diagonal(tokens: int, blocks: int, device: torch.device) -> torch.Tensor:
-    return torch.block_diag(*[torch.ones(tokens, tokens, dtype=torch.bool)] * blocks).to(device)
+    return torch.block_diag(*[torch.ones(tokens, tokens, dtype=torch.bool, device=device)] * blocks)
 
 
 _block_diagonal = functools.cache(_make_block_diagonal)  # eager: made once per size (a traced graph: inline)
