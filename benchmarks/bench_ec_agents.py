@@ -114,7 +114,7 @@ def main() -> None:
             precision = label.split()[0]
             count = counts[precision]
             limit = count / rates[precision]
-            reference = REFERENCE_MS.get(name)
+            reference = REFERENCE_MS.get(name) if args.threads == 2 else None  # quoted at 2 threads
             ms = seconds[label] * 1e3
             rows.append((name, label, ms, count / 1e9, limit * 1e3, seconds[label] / limit, reference))
             print(

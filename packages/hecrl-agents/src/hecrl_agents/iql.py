@@ -199,7 +199,7 @@ class GCIQL(nn.Module):
         compiled = self.__dict__.get("_compiled_losses")
         if compiled is not None:
             return compiled
-        return {name: getattr(self, f"_{name.replace('-', '_')}_loss") for name in self.LOSSES}
+        return {name: getattr(self, f"_{name}_loss") for name in self.LOSSES}
 
     def _value_loss(self, s, a, g_v):
         """Expectile regression of V(s, g_v) toward min of the target critics."""
