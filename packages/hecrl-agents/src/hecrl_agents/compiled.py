@@ -64,7 +64,7 @@ class CompiledFunction:
             self.failure = error
             warnings.warn(
                 f"torch.compile failed for the {self.name} ({describe(error)}); "
-                "running it eagerly from now on (set compile=off to skip compiling)",
+                "running it eagerly from now on (hecrl-train --compile off skips compiling)",
                 RuntimeWarning,
                 stacklevel=3,
             )
