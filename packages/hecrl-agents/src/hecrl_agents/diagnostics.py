@@ -83,7 +83,7 @@ def probe(agent, pairs: ProbePairs, seed: int = 0, chunk: int = 1024) -> dict[st
     for start in range(0, len(pairs.actions), chunk):
         rows = slice(start, start + chunk)
         s, g = agent.prepare(pairs.observations[rows]), agent.prepare(pairs.goals[rows])
-        a = torch.as_tensor(pairs.actions[rows], device=device)
+        a = torch.as_tensor(pairs.actions[rows], dtype=torch.float32, device=device)
         random_a = (torch.rand(a.shape, generator=generator) * 2 - 1).to(device)
         with torch.no_grad(), agent.autocast():
             parts["v"].append(agent.value(s, g).float())
