@@ -256,3 +256,31 @@ def test_modified_entities_matches_by_identity():
     assert modified_entities(subgoal, obs, count_agent=True) == 2
     subgoal[2, 1] += 0.03  # below the 0.04 threshold
     assert modified_entities(subgoal, obs) == 1
+
+
+@pytest.fixture(scope="module")
+def dataset_with_val(tmp_path_factory):
+    out = tmp_path_factory.mktemp("agents") / "ppp1-val"
+    return collect(
+        CollectConfig(
+            env="HECRL/PPP-Cube-1-v0", episodes=4, out=out, episode_length=30, seed=0, val_fraction=0.5
+        )
+    )
+
+
+@pytest.mark.parametrize("agent", ["gciql", "hiql", "ec-diffuser"])
+def test_evaluations_carry_the_offline_probes(dataset_with_val, tmp_path, agent):
+    """probe_* numbers beside the success at every evaluation (issue 17): all of them for the agents with
+    a goal-conditioned critic, the value ones for HIQL, none for EC-Diffuser (no value function)."""
+    extra = EC_TINY if agent.startswith("ec-") else ()
+    row = train(dataset_with_val, tmp_path / agent, 2, agent, extra).history[-1]
+    probes = {k for k in row if k.startswith("probe_")}
+    if agent == "gciql":
+        assert probes >= {"probe_value_rank", "probe_bc_mse", "probe_q_action_grad", "probe_q_data_minus_random"}
+    elif agent == "hiql":
+        assert probes == {"probe_value_rank", "probe_value_rank_far", "probe_value_mean"}
+    else:
+        assert probes == set()
+    assert all(np.isfinite(row[k]) or k.startswith("probe_value_rank") for k in probes)
+    off = train(dataset_with_val, tmp_path / f"{agent}-off", 2, agent, [*extra, "probes=false"]).history[-1]
+    assert not any(k.startswith("probe_") for k in off)

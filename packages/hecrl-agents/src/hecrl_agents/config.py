@@ -98,6 +98,10 @@ class TrainConfig:
     """TensorBoard scalars every this many updates."""
     eval_every: int = 50_000
     """Evaluate (and save latest/best checkpoints) every this many updates, and at the end."""
+    probes: bool = True
+    """At each evaluation also the offline probes of hecrl_agents.diagnostics on the dataset's validation
+    episodes (does V rank states by their steps to the goal? the actor's BC error, Q's action gradient):
+    probe_* columns beside the success in the history and the curve. IQL-family agents only."""
     subgoal_steps: int = 50
     """K of the subgoal targets min(i + K, t_goal) (HIQL, EC-SGIQL)."""
     iql: IQLConfig = field(default_factory=IQLConfig)

@@ -76,7 +76,10 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def probe(agent, pairs: ProbePairs, seed: int = 0, chunk: int = 1024) -> dict[str, float]:
-    """The probes of the module docstring for ``agent`` (GCIQL, HIQL, EC-IQL or EC-SGIQL)."""
+    """The probes of the module docstring for ``agent`` (GCIQL, EC-IQL or EC-SGIQL; HIQL: the value
+    probes only, its actor acts toward subgoals, not toward the pairs' far goals)."""
+    if getattr(agent, "hierarchical", False):
+        return value_probes(agent, pairs, chunk)
     generator = torch.Generator().manual_seed(seed)
     device = agent.normalizer.mean.device
     parts: dict[str, list] = {k: [] for k in ("v", "bc", "q_data", "q_rand", "q_pi", "grad", "q_abs")}
@@ -109,5 +112,24 @@ def probe(agent, pairs: ProbePairs, seed: int = 0, chunk: int = 1024) -> dict[st
         "q_data_minus_random": float((got["q_data"] - got["q_rand"]).mean()),
         "q_policy_minus_data": float((got["q_pi"] - got["q_data"]).mean()),
         "q_action_grad": float(got["grad"].mean() / (got["q_abs"].mean() + 1e-6)),
+        "pairs": int(len(steps)),
+    }
+
+
+def value_probes(agent, pairs: ProbePairs, chunk: int = 1024) -> dict[str, float]:
+    """``value_rank``, ``value_rank_far`` and ``value_mean`` alone (any agent with ``value``)."""
+    values = []
+    for start in range(0, len(pairs.actions), chunk):
+        rows = slice(start, start + chunk)
+        s, g = agent.prepare(pairs.observations[rows]), agent.prepare(pairs.goals[rows])
+        with torch.no_grad(), agent.autocast():
+            values.append(agent.value(s, g).float())
+    v = torch.cat(values).cpu().numpy().astype(np.float64)
+    steps = pairs.steps_to_goal
+    far = steps > 1
+    return {
+        "value_rank": _spearman(v, -steps),
+        "value_rank_far": _spearman(v[far], -steps[far]),
+        "value_mean": float(v.mean()),
         "pairs": int(len(steps)),
     }

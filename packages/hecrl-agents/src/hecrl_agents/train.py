@@ -25,6 +25,7 @@ from hecrl_agents.config import (
     config_from_dict,
     to_dict,
 )
+from hecrl_agents.diagnostics import probe, probe_pairs
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL
 from hecrl_agents.ec_diffuser import ECDiffuser, window_limits
 from hecrl_agents.evaluate import evaluate
@@ -169,6 +170,7 @@ class Trainer:
         self.step = 0
         self.best_success = -1.0
         self.history: list[dict] = []
+        self._probe_pairs = None  # made at the first evaluation
 
     # ----- checkpoints -----
     def checkpoint_path(self, name: str) -> Path:
@@ -198,7 +200,7 @@ class Trainer:
             return False
         checkpoint = torch.load(path, map_location=self.device, weights_only=False)
         # may change on resume (data: where the arrays live; the batches are the same)
-        free = ("steps", "eval", "device", "eval_every", "log_every", "compile", "data")
+        free = ("steps", "eval", "device", "eval_every", "log_every", "compile", "data", "probes")
         saved = _training_settings(checkpoint["config"], free)
         current = _training_settings(to_dict(self.config), free)
         if saved != current:
@@ -225,9 +227,22 @@ class Trainer:
             self.out / "eval" / f"step_{self.step}",
             encoder=self.dataset.metadata.get("encoder"),
         )
+        metrics.update(self.probe())
         metrics["step"] = self.step
         self.history.append(metrics)
         return metrics
+
+    def probe(self) -> dict:
+        """``probe_*`` numbers of ``hecrl_agents.diagnostics`` on validation pairs (``probes``; empty for
+        agents without a critic, and for datasets without validation episodes)."""
+        if not self.config.probes or not hasattr(self.agent, "critic"):
+            return {}
+        if self._probe_pairs is None:
+            if not self.dataset.episodes("val"):
+                self.config.probes = False
+                return {}
+            self._probe_pairs = probe_pairs(self.dataset, "val", pairs_per_episode=32, seed=0)
+        return {f"probe_{k}": v for k, v in probe(self.agent, self._probe_pairs).items() if k != "pairs"}
 
     def run(self) -> dict:
         from torch.utils.tensorboard import SummaryWriter
