@@ -276,7 +276,12 @@ def test_evaluations_carry_the_offline_probes(dataset_with_val, tmp_path, agent)
     row = train(dataset_with_val, tmp_path / agent, 2, agent, extra).history[-1]
     probes = {k for k in row if k.startswith("probe_")}
     if agent == "gciql":
-        assert probes >= {"probe_value_rank", "probe_bc_mse", "probe_q_action_grad", "probe_q_data_minus_random"}
+        assert probes >= {
+            "probe_value_rank",
+            "probe_bc_mse",
+            "probe_q_action_grad",
+            "probe_q_data_minus_random",
+        }
     elif agent == "hiql":
         assert probes == {"probe_value_rank", "probe_value_rank_far", "probe_value_mean"}
     else:
