@@ -51,7 +51,7 @@ class EvalConfig:
     policy_threads: int | None = 1
     """Torch threads of the policy process while evaluating (1: the cores go to the env workers; see
     bench_eval.py for the split); None = leave the process's setting."""
-    start_method: str = "auto"
+    start_method: Literal["auto", "fork", "forkserver", "spawn"] = "auto"
     """How env workers start: auto (fork where safe, else forkserver), fork, forkserver or spawn."""
     worker_timeout: float | None = 600.0
     """Seconds one reset or step of the env workers may take before evaluation stops; None = no limit."""
