@@ -196,6 +196,9 @@ def test_compiling_keeps_checkpoints_and_can_be_undone():
 
 def test_auto_compiles_long_runs_only():
     assert should_compile("auto", AUTO_MIN_UPDATES) and not should_compile("auto", AUTO_MIN_UPDATES - 1)
+    assert should_compile("auto", AUTO_MIN_UPDATES, "ec-iql") and should_compile("auto", 10**7, "ec-sgiql")
+    assert not should_compile("auto", 10**7, "gciql")  # flat agents: compiling measured no faster
+    assert should_compile("on", 1, "gciql")
     assert should_compile("on", 1) and not should_compile("off", 10**9)
     assert should_compile("True", 1) and not should_compile(False, 10**9)  # configs saved as bools
     with pytest.raises(ValueError, match="compile='fast': expected one of"):

@@ -27,15 +27,20 @@ LEGACY = {"true": "on", "false": "off"}  # configs saved when ``compile`` was a 
 # benchmarks/bench_compile.py measured on the 2-core CPU (docs/benchmarks.md), so that a cold compile
 # cache and a busy machine still pay off; shorter runs (smoke runs, tests) stay eager.
 AUTO_MIN_UPDATES = 20_000
+# ... and only the agents whose compiled update measured faster (bench_ec_agents.py: the EIT agents'
+# elementwise chains fuse); the flat MLP agents' updates are matmul-bound and compiled no faster
+# (bench_agents.py), and EC-Diffuser's compiled update is unmeasured.
+AUTO_AGENTS = ("ec-iql", "ec-sgiql")
 
 
-def should_compile(choice: str, updates: int) -> bool:
-    """Whether a run of ``updates`` remaining updates compiles under ``compile=choice``."""
+def should_compile(choice: str, updates: int, agent: str | None = None) -> bool:
+    """Whether a run of ``agent`` with ``updates`` remaining updates compiles under ``compile=choice``
+    (``agent`` None: any agent that auto compiles)."""
     choice = LEGACY.get(str(choice).lower(), choice)
     if choice not in COMPILE_CHOICES:
         raise ValueError(f"compile={choice!r}: expected one of {COMPILE_CHOICES}")
     if choice == "auto":
-        return updates >= AUTO_MIN_UPDATES
+        return updates >= AUTO_MIN_UPDATES and (agent is None or agent in AUTO_AGENTS)
     return choice == "on"
 
 

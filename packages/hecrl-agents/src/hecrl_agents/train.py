@@ -250,7 +250,7 @@ class Trainer:
         cfg = self.config
         self.out.mkdir(parents=True, exist_ok=True)
         resumed = self.try_resume()
-        if should_compile(cfg.compile, cfg.steps - self.step):
+        if should_compile(cfg.compile, cfg.steps - self.step, cfg.agent):
             compile_agent(self.agent)  # compiles at the first update (minutes on a CPU; then faster)
             self.compiled = True
         (self.out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
