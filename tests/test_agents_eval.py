@@ -195,8 +195,9 @@ def _checkpoint(path: Path) -> Path:
 def test_interrupted_hecrl_eval_leaves_no_worker(kill, tmp_path):
     """Ctrl-C reaches the terminal's whole process group; a kill only hecrl-eval itself."""
     checkpoint = _checkpoint(tmp_path / "a.pt")
-    command = [sys.executable, "-m", "hecrl_agents.evaluate", "--checkpoint", str(checkpoint)]
-    command += ["--out", str(tmp_path / "eval"), "episodes=4", "max_steps=1000000", "num_envs=2", "videos=0"]
+    command = [sys.executable, "-m", "hecrl_agents.cli.eval", "--checkpoint", str(checkpoint)]
+    command += ["--out", str(tmp_path / "eval"), "--eval.episodes", "4", "--eval.max-steps", "1000000"]
+    command += ["--eval.num-envs", "2", "--eval.videos", "0"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     process = subprocess.Popen(
         command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True
