@@ -316,10 +316,10 @@ def test_hecrl_eval_runs_the_five_tasks_in_task_mode(tmp_path):
     from hecrl_agents.evaluate import evaluate
 
     class StandStill:
-        def reset_episode(self):
+        def reset_episode(self, rows=None, episodes=None):
             pass
 
-        def act(self, observation, goal):
+        def act(self, observation, goal, rows=None):
             return np.zeros((len(observation), 5), dtype=np.float32)
 
     config = EvalConfig(episodes=6, max_steps=3, videos=0)

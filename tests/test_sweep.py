@@ -157,6 +157,41 @@ def test_an_interrupted_run_resumes_and_keeps_its_clock(tmp_path, shared_data):
         run_job(job(tmp_path, more_episodes, shared_data))
 
 
+def test_a_stopped_run_leaves_its_curve_so_far_and_the_report_says_so(tmp_path, shared_data, monkeypatch):
+    """A run killed after its second evaluation (before that checkpoint is saved) has a result with
+    done: false, its two evaluations and the updates done; the page says it is in progress; the sweep
+    then resumes it from the first checkpoint and finishes it."""
+    from hecrl_agents.train import Trainer
+
+    save = Trainer.save
+
+    def crash_at_20(self, name):
+        if self.step == 20:
+            raise KeyboardInterrupt
+        save(self, name)
+
+    monkeypatch.setattr(Trainer, "save", crash_at_20)
+    experiment = tiny(tmp_path, updates=30)
+    with pytest.raises(KeyboardInterrupt):
+        run_job(job(tmp_path, experiment, shared_data))
+    partial = json.loads((tmp_path / "results/tiny/gciql/seed_0.json").read_text())
+    assert partial["done"] is False
+    assert [e["step"] for e in partial["evaluations"]] == [10, 20]
+    assert (partial["budget"]["updates"], partial["budget"]["target_updates"]) == (20, 30)
+    assert partial["final"] == partial["evaluations"][-1]
+    write_report(ReportConfig(paths=[str(tmp_path / "results")], pages_dir=str(tmp_path / "pages")))
+    page = (tmp_path / "pages/tiny.md").read_text()
+    assert "**In progress**" in page and "GCIQL: seed 0 at 20 of 30 updates" in page
+    assert "| 20 (in progress) |" in page
+    monkeypatch.setattr(Trainer, "save", save)
+    run_job(job(tmp_path, experiment, shared_data))
+    done = json.loads((tmp_path / "results/tiny/gciql/seed_0.json").read_text())
+    assert done["done"] is True and [e["step"] for e in done["evaluations"]] == [10, 20, 30]
+    assert done["budget"]["updates"] == 30
+    write_report(ReportConfig(paths=[str(tmp_path / "results")], pages_dir=str(tmp_path / "pages")))
+    assert "In progress" not in (tmp_path / "pages/tiny.md").read_text()
+
+
 def test_submitit_local_executor(tmp_path, shared_data):
     pytest.importorskip("submitit", reason="submitit is not installed (pip install 'hecrl-agents[slurm]')")
     from hecrl_agents.experiments.launchers import SlurmConfig

@@ -235,12 +235,9 @@ class Trainer:
     def probe(self) -> dict:
         """``probe_*`` numbers of ``hecrl_agents.diagnostics`` on validation pairs (``probes``; empty for
         agents without a critic, and for datasets without validation episodes)."""
-        if not self.config.probes or not hasattr(self.agent, "critic"):
+        if not self.config.probes or not hasattr(self.agent, "critic") or not self.dataset.episodes("val"):
             return {}
         if self._probe_pairs is None:
-            if not self.dataset.episodes("val"):
-                self.config.probes = False
-                return {}
             self._probe_pairs = probe_pairs(self.dataset, "val", pairs_per_episode=32, seed=0)
         return {f"probe_{k}": v for k, v in probe(self.agent, self._probe_pairs).items() if k != "pairs"}
 

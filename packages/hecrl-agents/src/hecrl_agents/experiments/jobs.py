@@ -108,8 +108,9 @@ def run_job_file(path: str) -> None:
 
 
 # ----- training -----
-def _timed_trainer(config):
-    """A Trainer whose evaluations record the run's cumulative wall time and their own duration."""
+def _timed_trainer(config, on_evaluation=None):
+    """A Trainer whose evaluations record the run's cumulative wall time and their own duration, then
+    call ``on_evaluation(history)`` (the sweep writes the run's result so far)."""
     from hecrl_agents.train import Trainer
 
     class TimedTrainer(Trainer):
@@ -128,6 +129,8 @@ def _timed_trainer(config):
             self._eval_total += metrics["eval_seconds"]
             metrics["eval_seconds_total"] = self._eval_total
             metrics["wall_seconds"] = self._prior[0] + time.perf_counter() - self._segment_start
+            if on_evaluation is not None:
+                on_evaluation(self.history)
             return metrics
 
     return TimedTrainer(config)
@@ -138,12 +141,48 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
 
     root = ensure_dataset(experiment, run.recipe, spec.datasets_dir, spec.threads, spec.device)
     check_protocol(run)
-    trainer = _timed_trainer(run.config)
+    marker = json.loads((root / "recipe.json").read_text())
+
+    def partial(history: list[dict]) -> None:
+        """The trained method's result so far (``done: false``): curves of unfinished runs can be read,
+        and committed, while the sweep that resumes them is still to come."""
+        if history and history[-1]["step"] < run.config.steps:
+            result = _result(experiment, run, spec, marker, [dict(h) for h in history], run.method)
+            result.update(final=result["evaluations"][-1], done=False)
+            write_result(spec.results_dir, result)
+
+    trainer = _timed_trainer(run.config, on_evaluation=partial)
     trainer.run()
     history = [dict(h) for h in trainer.history]
     checkpoint = run.run_dir / "checkpoints" / f"{_checkpoint_name(experiment)}.pt"
-    marker = json.loads((root / "recipe.json").read_text())
-    common = {
+    written = []
+    for name in [run.method, *run.derived]:
+        method = experiment.methods[name]
+        result = _result(experiment, run, spec, marker, history, name)
+        extras = run_extras(experiment, run, name, checkpoint, spec.device)
+        if method.from_method:  # one evaluation of the trained run's checkpoint, with the variant
+            final = extras.pop("final")
+            final["step"] = final.get("checkpoint_step", run.config.steps)
+            result["evaluations"] = [final]
+            result["budget"]["variant_eval_seconds"] = final.get("eval_seconds")
+            result["videos"] = _videos(run.run_dir, run.run_dir / "extras" / name / "eval")
+        result["final"] = result["evaluations"][-1] if result["evaluations"] else {}
+        result.update(extras)
+        result["done"] = True
+        written.append(write_result(spec.results_dir, result))
+        folder = run.run_dir if name == run.method else run.run_dir / "extras" / name
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "result.json").write_text(json.dumps(result, indent=2, default=float))
+    return written
+
+
+def _result(experiment, run: resolve.Run, spec: JobSpec, marker: dict, history: list[dict], name: str):
+    """The result of method ``name`` of a run from its evaluation ``history`` (its last row: the
+    updates done so far), without the variant evaluations and extras of a finished run."""
+    method = experiment.methods[name]
+    transitions = int(marker.get("transitions", {}).get("train", 0))
+    last = history[-1]["step"] if history else None
+    return {
         "schema": 1,
         "experiment": experiment.name,
         "title": experiment.title,
@@ -165,48 +204,24 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
         "machine": machine(spec.device),
         "run_dir": str(run.run_dir),
         "training": training_curves(run.run_dir),
+        "method": name,
+        "label": method.label or name,
+        "variant": method.variant,
+        "paper": dict(method.paper),
+        "budget": {
+            "transitions": transitions,
+            "updates": last if last is not None else run.config.steps,  # done so far
+            "target_updates": run.config.steps,
+            "batch_size": run.config.batch_size,
+            "eval_every": run.config.eval_every,
+            "eval_episodes": run.config.eval.episodes,
+            "wall_seconds": history[-1].get("wall_seconds") if history else None,
+            "eval_seconds": history[-1].get("eval_seconds_total") if history else None,
+        },
+        "created": now(),
+        "evaluations": history,
+        "videos": _videos(run.run_dir, run.run_dir / "eval" / f"step_{last}"),
     }
-    transitions = int(marker.get("transitions", {}).get("train", 0))
-    budget = {
-        "transitions": transitions,
-        "updates": run.config.steps,
-        "batch_size": run.config.batch_size,
-        "eval_every": run.config.eval_every,
-        "eval_episodes": run.config.eval.episodes,
-        "wall_seconds": history[-1].get("wall_seconds") if history else None,
-        "eval_seconds": history[-1].get("eval_seconds_total") if history else None,
-    }
-    written = []
-    for name in [run.method, *run.derived]:
-        method = experiment.methods[name]
-        result = {
-            **common,
-            "method": name,
-            "label": method.label or name,
-            "variant": method.variant,
-            "paper": dict(method.paper),
-            "budget": dict(budget),
-            "created": now(),
-        }
-        extras = run_extras(experiment, run, name, checkpoint, spec.device)
-        if method.from_method:  # one evaluation of the trained run's checkpoint, with the variant
-            final = extras.pop("final")
-            final["step"] = final.get("checkpoint_step", run.config.steps)
-            result["evaluations"] = [final]
-            result["budget"]["variant_eval_seconds"] = final.get("eval_seconds")
-            result["videos"] = _videos(run.run_dir, run.run_dir / "extras" / name / "eval")
-        else:
-            result["evaluations"] = history
-            last = history[-1]["step"] if history else None
-            result["videos"] = _videos(run.run_dir, run.run_dir / "eval" / f"step_{last}")
-        result["final"] = result["evaluations"][-1] if result["evaluations"] else {}
-        result.update(extras)
-        result["done"] = True
-        written.append(write_result(spec.results_dir, result))
-        folder = run.run_dir if name == run.method else run.run_dir / "extras" / name
-        folder.mkdir(parents=True, exist_ok=True)
-        (folder / "result.json").write_text(json.dumps(result, indent=2, default=float))
-    return written
 
 
 # evaluation settings that change what an evaluation measures (videos and eval_every do not)

@@ -134,8 +134,20 @@ def _final_section(summary: ExperimentSummary, paper: PaperResults, assets: Path
         "## Final checkpoint\n\n"
         "Mean ± std over seeds [stratified-bootstrap 95% interval], at the last evaluation.\n\n"
         + md_table(header, rows)
+        + progress_note(methods)
         + "\nAs CSV: [final.csv]("
         + f"{assets.name}/final.csv)\n"
+    )
+
+
+def progress_note(methods: list[MethodSummary]) -> str:
+    """Which runs are still short of their budget (their numbers are at their last evaluation)."""
+    unfinished = [f"{m.label}: {m.progress_text()}" for m in methods if m.unfinished]
+    if not unfinished:
+        return ""
+    return (
+        "\n**In progress** (stopped before their last update; `hecrl-sweep` resumes them, and these numbers "
+        "are at their last evaluation): " + "; ".join(unfinished) + ".\n"
     )
 
 
@@ -169,6 +181,8 @@ def budget_row(method: MethodSummary) -> list:
     """The cells of BUDGET_HEADER for one method."""
     b = method.budget()
     updates = f"{b['updates']:,}" + (f" (checkpoints of {b['variant_of']})" if b["variant_of"] else "")
+    if method.unfinished:
+        updates += " (in progress)"
     rate = f"{b['updates_per_second']:.1f}" if b["updates_per_second"] else "-"
     paper = f"{b['paper_updates']:,}: {minutes(b['paper_seconds'])}" if b["paper_seconds"] else "-"
     return [

@@ -58,6 +58,19 @@ class MethodSummary:
     def seeds(self) -> list[int]:
         return [r["seed"] for r in self.results]
 
+    @property
+    def unfinished(self) -> list[dict]:
+        """Results of runs stopped before their last update (``done: false``; the sweep resumes them)."""
+        return [r for r in self.results if not r.get("done", True)]
+
+    def progress_text(self) -> str:
+        """'seed 0 at 7,500 of 40,000 updates; ...' for the unfinished runs, '' when all are done."""
+        return "; ".join(
+            f"seed {r['seed']} at {r['budget']['updates']:,} of {r['budget'].get('target_updates', 0):,}"
+            " updates"
+            for r in self.unfinished
+        )
+
     def final_values(self, metric: str) -> list[float]:
         return [float(r["final"][metric]) for r in self.results if metric in r.get("final", {})]
 
