@@ -84,7 +84,10 @@ def test_cosine_schedule_matches_the_spec_table():
     torch.testing.assert_close(emb[1, :32], torch.sin(3 * freqs))
 
 
-@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+@pytest.mark.parametrize(
+    "precision",
+    ["float32", pytest.param("bfloat16", marks=pytest.mark.slow)],  # bf16: a minute on 2 cores
+)
 def test_diffuser_samples_both_modes_where_mse_averages(precision):
     """Subgoals are +1 or -1 (50/50) for the same (state, goal): the diffuser must sample both modes and
     not the mean; a deterministic MSE regressor (the AWR model without weights) lands in between. The
