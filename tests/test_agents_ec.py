@@ -86,7 +86,7 @@ def test_cosine_schedule_matches_the_spec_table():
 
 @pytest.mark.parametrize(
     "precision",
-    ["float32", pytest.param("bfloat16", marks=pytest.mark.slow)],  # bf16: a minute on 2 cores
+    ["float32", pytest.param("bfloat16", marks=pytest.mark.slow)],  # bf16: the slowest test
 )
 def test_diffuser_samples_both_modes_where_mse_averages(precision):
     """Subgoals are +1 or -1 (50/50) for the same (state, goal): the diffuser must sample both modes and
