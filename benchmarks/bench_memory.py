@@ -30,8 +30,8 @@ For each dataset, one at a time (each is deleted before the next is written):
 Every layout trains GCIQL (the paper's MLPs, on the flattened frames): the data path, which is what is
 measured, is the same for every agent but EC-Diffuser, and the entity agents' updates are too slow on a
 shared 2-core CPU for this many runs. The memory slope is a least-squares line through the sizes of one
-layout (MB per million frames). Datasets go to ``--data-dir`` (default /work/bench-data, outside the
-repository) and are removed.
+layout (MB per million frames). Datasets go to ``--data-dir`` (default: hecrl-bench-memory in the
+system's temporary directory, outside the repository) and are removed.
 
     .venv/bin/python benchmarks/bench_memory.py          # full run (~1 h), appends to docs/benchmarks.md
     .venv/bin/python benchmarks/bench_memory.py --quick  # 10k and 20k frames, 10 updates, never appends
@@ -45,6 +45,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -344,7 +345,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument("--quick", action="store_true", help="small sizes; never appends")
     parser.add_argument(
-        "--data-dir", default="/work/bench-data", help="where the datasets go (removed after)"
+        "--data-dir",
+        default=str(Path(tempfile.gettempdir()) / "hecrl-bench-memory"),
+        help="where the datasets go (removed after; needs about 12 GB free)",
     )
     parser.add_argument("--layouts", default=",".join(LAYOUTS), help="comma-separated subset of layouts")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
