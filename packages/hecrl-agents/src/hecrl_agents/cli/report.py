@@ -1,7 +1,8 @@
 """``hecrl-report RESULTS...``: tables (Markdown, CSV), plots and one page per experiment.
 
-hecrl-report results/cpu/ppp-cube-1-state          # docs/results/cpu/ppp-cube-1-state.md
-hecrl-report results --index docs/results.md       # every page and the overview with the paper
+``hecrl-report results/cpu/ppp-cube-1-state`` writes docs/results/cpu/ppp-cube-1-state.md;
+
+``hecrl-report results --index docs/results.md`` writes every page and the overview with the paper.
 """
 
 from __future__ import annotations
