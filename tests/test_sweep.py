@@ -183,6 +183,17 @@ def test_a_stopped_run_leaves_its_curve_so_far_and_the_report_says_so(tmp_path, 
     page = (tmp_path / "pages/tiny.md").read_text()
     assert "**In progress**" in page and "GCIQL: seed 0 at 20 of 30 updates" in page
     assert "| 20 (in progress) |" in page
+    assert "## Offline probes" not in page  # the tiny recipe has no validation episodes
+    # with probes in the evaluations (datasets with validation episodes), the page tabulates them
+    for k, evaluation in enumerate(partial["evaluations"]):
+        evaluation.update(probe_value_rank=0.5 + k / 10, probe_q_action_grad=0.0)
+    probed = tmp_path / "probed/tiny/gciql"
+    probed.mkdir(parents=True)
+    (probed / "seed_0.json").write_text(json.dumps(partial))
+    write_report(ReportConfig(paths=[str(tmp_path / "probed")], pages_dir=str(tmp_path / "probed-pages")))
+    page = (tmp_path / "probed-pages/tiny.md").read_text()
+    assert "| GCIQL | 10 | 0.500 | 0.000 |" in page and "| GCIQL | 20 | 0.600 | 0.000 |" in page
+    assert (tmp_path / "probed-pages/tiny/probes.png").read_bytes()[:4] == b"\x89PNG"
     monkeypatch.setattr(Trainer, "save", save)
     run_job(job(tmp_path, experiment, shared_data))
     done = json.loads((tmp_path / "results/tiny/gciql/seed_0.json").read_text())

@@ -77,6 +77,7 @@ def write_page(
     parts.append(_budget_section(summary))
     parts.append(_curve_section(summary, assets, link, threshold))
     parts.append(_training_section(summary, assets, link))
+    parts.append(_probe_section(summary, assets, link))
     parts.append(_factoredness_section(summary, paper, assets, link))
     parts.append(_generalisation_section(summary, paper, assets, link))
     parts.append(_video_section(summary, link))
@@ -266,6 +267,45 @@ def _training_section(summary: ExperimentSummary, assets: Path, link) -> str:
     return (
         "## Training\n\nLogged training scalars (mean over seeds); the table gives each one's last value.\n\n"
         f"![training scalars]({link(figure)})\n\n" + md_table(["method", *tags], rows)
+    )
+
+
+PROBES = {  # hecrl_agents.diagnostics, measured at every evaluation of the IQL-family agents
+    "probe_value_rank": "V rank",
+    "probe_value_rank_far": "V rank (far)",
+    "probe_bc_mse": "BC error",
+    "probe_q_data_minus_random": "Q(data) - Q(random)",
+    "probe_q_action_grad": "Q action gradient",
+}
+
+
+def _probe_section(summary: ExperimentSummary, assets: Path, link) -> str:
+    """The offline probes along the update axis: which part of a run that does not learn is failing."""
+    trained = [m for m in summary.methods if not m.variant]
+    keys = [k for k in PROBES if any(m.curves(k) for m in trained)]
+    if not keys:
+        return ""
+    series = {PROBES[k]: {m.label: m.curves(k) for m in trained if m.curves(k)} for k in keys}
+    figure = plots.training_plot(series, assets / "probes.png", f"{summary.row}: offline probes")
+    rows, csv_rows = [], []
+    for method in trained:
+        curves = {k: method.curves(k) for k in keys}
+        steps = sorted({s for k in keys for c in curves[k] for s in c})
+        for step in steps:
+            means = [np.mean([c[step] for c in curves[k] if step in c] or [np.nan]) for k in keys]
+            rows.append([method.label, f"{step:,}", *(f"{v:.3f}" for v in means)])
+            csv_rows.append([method.label, step, *(_num(v) for v in means)])
+    write_csv(assets / "probes.csv", ["method", "updates", *keys], csv_rows)
+    return (
+        "## Offline probes\n\n"
+        "On held-out (validation) episodes of the dataset, at every evaluation (mean over seeds; "
+        "`hecrl_agents.diagnostics`, docs/agents.md): V rank is the Spearman correlation of V(s, g) with "
+        "minus the true steps to the goal (far: pairs not solved at the next step), BC error the actor's "
+        "squared error to the data action, Q(data) - Q(random) how much the critic prefers the data action, "
+        "and the Q action gradient |dQ/da| / |Q| at the policy's action (0: the actor gets no signal from Q)."
+        f"\n\n![offline probes]({link(figure)})\n\n"
+        + md_table(["method", "updates", *(PROBES[k] for k in keys)], rows)
+        + f"\nAs CSV: [probes.csv]({assets.name}/probes.csv)\n"
     )
 
 
