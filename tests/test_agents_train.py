@@ -54,29 +54,21 @@ def test_config_errors_name_the_problem():
             resolve_device("cuda")
 
 
-def test_train_cli_errors():
-    unknown = subprocess.run(
-        [sys.executable, "-m", "hecrl_agents.cli.train", "--dataset", "x", "--iql.alpah", "1"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert unknown.returncode == 2 and "--iql.alpah" in unknown.stderr and "--iql.alpha" in unknown.stderr
-    missing = subprocess.run(
-        [sys.executable, "-m", "hecrl_agents.cli.train", "--dataset", "/nonexistent/data"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert missing.returncode == 2 and "/nonexistent/data does not exist" in missing.stderr
+def test_train_cli_errors(capsys):
+    """In process (hecrl-train's main with an argv): each error exits 2 and names the problem."""
+    from hecrl_agents.cli.train import main
+
+    def fails(*argv) -> str:
+        with pytest.raises(SystemExit) as exit_info:
+            main(list(argv))
+        assert exit_info.value.code == 2
+        return capsys.readouterr().err
+
+    unknown = fails("--dataset", "x", "--iql.alpah", "1")
+    assert "--iql.alpah" in unknown and "--iql.alpha" in unknown
+    assert "/nonexistent/data does not exist" in fails("--dataset", "/nonexistent/data")
     if not torch.cuda.is_available():
-        cuda = subprocess.run(
-            [sys.executable, "-m", "hecrl_agents.cli.train", "--dataset", "x", "--device", "cuda"],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert cuda.returncode == 2 and "CUDA is not available" in cuda.stderr
+        assert "CUDA is not available" in fails("--dataset", "x", "--device", "cuda")
 
 
 def test_config_file(tmp_path):
