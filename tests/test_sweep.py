@@ -324,3 +324,16 @@ def test_cli_errors_and_print_config(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_code:
         report.main([str(tmp_path / "nothing")])
     assert exit_code.value.code == 2 and "not a result JSON" in capsys.readouterr().err
+
+
+def test_default_jobs_use_every_core_as_one_thread_jobs(tmp_path):
+    """No flags: one 1-thread job per core, at most one per run (measured faster than one 2-thread job:
+    bench_sweep_throughput.py); flags are kept as given."""
+    from hecrl_agents.experiments.sweep import jobs_and_threads
+
+    config = SweepConfig(experiment=str(tiny(tmp_path)))
+    assert jobs_and_threads(config, cores=2, runs=6) == (2, 1)
+    assert jobs_and_threads(config, cores=2, runs=1) == (1, 2)  # one run keeps every core
+    assert jobs_and_threads(config, cores=8, runs=3) == (3, 2)
+    assert jobs_and_threads(SweepConfig(experiment="x", jobs=1), cores=2, runs=6) == (1, 2)
+    assert jobs_and_threads(SweepConfig(experiment="x", threads=2), cores=2, runs=6) == (1, 2)

@@ -48,9 +48,9 @@ class EvalConfig:
     """Height of the video's camera frames (the agent's observations keep the env's image_size)."""
     redraw_solved: bool = False
     """Redraw (deterministically) tasks whose goal already holds at reset; off: the paper's protocol."""
-    policy_threads: int | None = 1
-    """Torch threads of the policy process while evaluating (1: the cores go to the env workers; see
-    bench_eval.py for the split); None = leave the process's setting."""
+    policy_threads: int | None = None
+    """Torch threads of the policy process while evaluating; None = leave the process's setting (a sweep
+    job's thread budget, else torch's default), measured faster than 1 for every case of bench_eval.py."""
     start_method: Literal["auto", "fork", "forkserver", "spawn"] = "auto"
     """How env workers start: auto (fork where safe, else forkserver), fork, forkserver or spawn."""
     worker_timeout: float | None = 600.0

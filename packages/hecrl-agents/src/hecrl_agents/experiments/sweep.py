@@ -43,7 +43,8 @@ class SweepConfig:
     launcher: Literal["local", "slurm", "ray"] = "local"
     """local processes, SLURM through submitit (hecrl-agents[slurm]) or Ray (hecrl-agents[ray])."""
     jobs: int | None = None
-    """Jobs at a time; default: 1 (local, ray), no limit (slurm)."""
+    """Jobs at a time; default: local one per core (at most one per run; measured faster than one job
+    with every thread), ray 1, slurm no limit."""
     threads: int | None = None
     """Torch threads per job; default: cores // jobs (slurm: 8)."""
     runs_dir: str = "runs"
@@ -95,8 +96,14 @@ def parse_list(text: str | None, kind=str, what: str = "list") -> list | None:
         raise ExperimentError(f"--{what} {text!r}: expected comma-separated {kind.__name__}s") from error
 
 
-def jobs_and_threads(config: SweepConfig, cores: int | None = None) -> tuple[int | None, int]:
-    """(concurrent jobs, threads per job) from the flags and the cores available."""
+def jobs_and_threads(
+    config: SweepConfig, cores: int | None = None, runs: int | None = None
+) -> tuple[int | None, int]:
+    """(concurrent jobs, threads per job) from the flags, the cores available and the ``runs`` to do.
+
+    With neither flag, one 1-thread job per core (at most one per run, the rest of the cores as threads):
+    on the 2-core CPU two 1-thread jobs made 1.49x (GCIQL) and 1.32x (EC-IQL) the updates per second of
+    one 2-thread job (benchmarks/bench_sweep_throughput.py, docs/benchmarks.md)."""
     cores = cores or available_cores()
     for name in ("jobs", "threads"):
         value = getattr(config, name)
@@ -105,7 +112,8 @@ def jobs_and_threads(config: SweepConfig, cores: int | None = None) -> tuple[int
     if config.launcher == "slurm":
         return config.jobs, config.threads or 8
     if config.jobs is None and config.threads is None:
-        return 1, cores
+        jobs = max(1, min(cores, runs or cores)) if config.launcher == "local" else 1
+        return jobs, max(1, cores // jobs)
     if config.threads is None:
         return config.jobs, max(1, cores // config.jobs)
     jobs = config.jobs or max(1, cores // config.threads)
@@ -182,9 +190,9 @@ def run_sweep(config: SweepConfig) -> SweepOutcome:
     from hecrl_agents.experiments.datasets import is_complete
 
     experiment, runs, datasets_dir = plan(config)
-    jobs, threads = jobs_and_threads(config)
     finished = [] if config.rerun else [r for r in runs if is_finished(experiment, r, config.results_dir)]
     pending = [r for r in runs if r not in finished]
+    jobs, threads = jobs_and_threads(config, runs=len(pending))
     label = lambda r: f"{r.method}-seed_{r.seed}"  # noqa: E731
     say(
         f"{experiment.name}: {len(runs)} runs, {len(finished)} finished (skipped), {len(pending)} to run; "
