@@ -13,6 +13,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from test_agents_iql import fake_batch
 
 from hecrl_agents.compiled import AUTO_MIN_UPDATES, compile_agent, should_compile, uncompile_agent
 from hecrl_agents.diffusion import DiffuserConfig
@@ -69,19 +70,7 @@ def batch(name: str, seed: int) -> dict:
             "actions": rng.uniform(-1, 1, (B, 3, ACTIONS)).astype(np.float32),
         }
 
-    def obs():
-        return rng.normal(size=(B, *SHAPE)).astype(np.float32)
-
-    return {
-        "observations": obs(),
-        "next_observations": obs(),
-        "value_goals": obs(),
-        "policy_goals": obs(),
-        "subgoals": obs(),
-        "actions": rng.uniform(-1, 1, (B, ACTIONS)).astype(np.float32),
-        "rewards": -(rng.uniform(size=B) < 0.8).astype(np.float32),
-        "masks": np.ones(B, np.float32),
-    }
+    return fake_batch(rng, b=B, shape=SHAPE, action_dim=ACTIONS)  # the IQL tests' random batch
 
 
 def assert_same_training(plain, compiled, name: str, updates: int = 3) -> None:
