@@ -147,6 +147,10 @@ def test_recipes_are_shared_by_content_and_fingerprints_follow_settings(tmp_path
     )
     assert fingerprint(one, run_one) == fingerprint(two, plan_runs(two)[0])
     assert fingerprint(one, run_one) != fingerprint(one, run_two)
+    # the matmul precision is the machine's choice, like compiling: results stay valid across machines
+    fp32 = plan_runs(one)[0]
+    fp32.config.iql.precision = "float32"
+    assert fingerprint(one, fp32) == fingerprint(one, run_one)
 
 
 def test_stratified_bootstrap_resamples_within_tasks():

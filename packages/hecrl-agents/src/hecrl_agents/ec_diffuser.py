@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -26,6 +27,7 @@ from torch import nn
 from hecrl_agents.acting import RowActing
 from hecrl_agents.diffusion import AdaLNTransformer, CosineSchedule, row_noise, sinusoidal_embedding
 from hecrl_agents.iql import FUSED_ADAM, to_floats
+from hecrl_agents.precision import PRECISIONS, resolve_precision
 from hecrl_data.episode_file import DatasetError
 from hecrl_data.stats import FeatureStats, dataset_stats
 
@@ -68,14 +70,15 @@ class ECDiffuserConfig:
     """Clip the predicted x_0 to [-1, 1] during sampling (the reference: off)."""
     zero_init: bool = False
     """Zero-initialise the AdaLN maps (the reference's N(0, 0.02) re-init is the default)."""
-    precision: str = "bfloat16"
-    """Matmul precision of the denoiser: bfloat16 (autocast) or float32; losses stay in float32."""
+    precision: Literal["auto", "bfloat16", "float32"] = "auto"
+    """Matmul precision of the denoiser: bfloat16 (autocast), float32, or auto (bfloat16 where the device
+    computes it natively, hecrl_agents.precision); losses stay in float32."""
 
     def __post_init__(self):
         if self.horizon < 2:
             raise ValueError(f"horizon={self.horizon}: EC-Diffuser needs >= 2 slots (the state and the goal)")
-        if self.precision not in ("bfloat16", "float32"):
-            raise ValueError(f"precision={self.precision!r}: expected 'bfloat16' or 'float32'")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision={self.precision!r}: expected one of {PRECISIONS}")
         if self.ema_every < 1:
             raise ValueError(f"ema_every must be >= 1, got {self.ema_every}")
 
@@ -240,8 +243,8 @@ class ECDiffuser(RowActing, nn.Module):
         return (a + 1) / 2 * (self.action_high - self.action_low) + self.action_low
 
     def autocast(self):
-        """bfloat16 matmuls (``precision="bfloat16"``); attention itself runs in float32 (EntityAttention)."""
-        enabled = self.config.precision == "bfloat16"
+        """bfloat16 matmuls where ``precision`` resolves to bfloat16; attention runs in float32 (EntityAttention)."""
+        enabled = resolve_precision(self.config.precision, self.device) == "bfloat16"
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
 
     def _generator(self, kind: str) -> torch.Generator:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ from torch import nn
 from hecrl_agents.acting import RowActing
 from hecrl_agents.networks import Actor, GoalActor, TwinQ, ValueNet
 from hecrl_agents.normalizer import ObsNormalizer
+from hecrl_agents.precision import resolve_precision
 
 FUSED_ADAM = True  # one fused kernel per optimiser step (CPU and CUDA); same maths as the default Adam
 
@@ -53,8 +55,9 @@ class IQLConfig:
     """HIQL: AWR weights are clipped at this value."""
     awr_reference_broadcast: bool = False
     """HIQL: reproduce the reference's bug that turns the AWR loss into mean(w) * mean(loss)."""
-    precision: str = "bfloat16"
-    """Matmul precision of the hidden layers: bfloat16 (autocast) or float32."""
+    precision: Literal["auto", "bfloat16", "float32"] = "auto"
+    """Matmul precision of the hidden layers: bfloat16 (autocast), float32, or auto (bfloat16 where the
+    device computes it natively: AMX or AVX512-BF16 CPUs, CUDA; see hecrl_agents.precision)."""
     hidden_dim: int = 512
     """Width of every hidden layer."""
     num_layers: int = 4
@@ -242,10 +245,11 @@ class GCIQL(RowActing, nn.Module):
         return loss, stats
 
     def autocast(self):
-        """bfloat16 matmuls (``precision="bfloat16"``: about 1.8x faster on CPUs with AMX, and on GPUs);
-        the output layers and all losses stay in float32."""
+        """bfloat16 matmuls where ``precision`` resolves to bfloat16 (faster on CPUs with AMX and on GPUs,
+        slower on CPUs without native bfloat16); the output layers and all losses stay in float32."""
         device = self.normalizer.mean.device.type
-        return torch.autocast(device, dtype=torch.bfloat16, enabled=self.config.precision == "bfloat16")
+        enabled = resolve_precision(self.config.precision, device) == "bfloat16"
+        return torch.autocast(device, dtype=torch.bfloat16, enabled=enabled)
 
     def _extra_update(self, b: dict) -> dict[str, torch.Tensor]:
         return {}

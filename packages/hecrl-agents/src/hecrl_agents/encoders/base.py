@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hecrl_agents.precision import native_bfloat16
+
 CHECKPOINT_FORMAT = 1
 PRECISIONS = ("auto", "fp32", "bf16")
 
@@ -175,19 +177,17 @@ def tensor_to_images(images: torch.Tensor) -> np.ndarray:
 
 # ----- precision -----
 def resolve_precision(precision: str, device: torch.device | str, kind: str | None = None) -> str:
-    """ "auto" -> bf16 autocast where the device computes it natively (AMX/AVX512-BF16 CPUs, CUDA), else
-    fp32. For DLP, "auto" adds no outer autocast: DLPConfig.precision decides which of its parts run in
-    bf16 (positions and rendering need float32)."""
+    """ "auto" -> bf16 autocast where the device computes it natively (AMX/AVX512-BF16 CPUs, CUDA; not
+    AVX-512 alone, where oneDNN emulates it, slower than fp32), else fp32. For DLP, "auto" adds no outer
+    autocast: DLPConfig.precision decides which of its parts run in bf16 (positions and rendering need
+    float32)."""
     if precision not in PRECISIONS:
         raise EncoderError(f"precision={precision!r} is not one of {PRECISIONS}")
     if precision != "auto":
         return precision
     if kind == "dlp":
         return "fp32"
-    device = torch.device(device)
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
+    return "bf16" if native_bfloat16(torch.device(device).type) else "fp32"
 
 
 def autocast(precision: str, device: torch.device | str):

@@ -35,8 +35,10 @@ from hecrl_agents.experiments.schema import (
 
 SUBGOAL_AGENTS = ("hiql", "ec-sgiql")  # agents whose first subgoal the factoredness extra measures
 VARIANTS = ("ours", "max-value", "random-sample", "ec-iql")  # hecrl_agents.evaluate.VARIANTS
-# TrainConfig keys that do not change what a run computes (left out of its fingerprint)
+# TrainConfig keys that do not change what a run computes (left out of its fingerprint); the matmul
+# precision, like compiling, is the machine's choice (hecrl_agents.precision) and changes only rounding
 MACHINE_KEYS = ("dataset", "out", "device", "compile", "log_every")
+PRECISION_KEYS = ("iql", "ecd")  # sections whose ``precision`` is left out too
 
 
 @dataclass
@@ -164,6 +166,8 @@ def train_config(
 def fingerprint(experiment: Experiment, run: Run) -> str:
     """What decides a run's results: its config (not paths or device), recipe, protocol and extras."""
     config = {k: v for k, v in to_dict(run.config).items() if k not in MACHINE_KEYS}
+    for section in PRECISION_KEYS:
+        config[section] = {k: v for k, v in config[section].items() if k != "precision"}
     methods = {m: dataclasses.asdict(experiment.methods[m]) for m in [run.method, *run.derived]}
     for method in methods.values():
         method.pop("label")

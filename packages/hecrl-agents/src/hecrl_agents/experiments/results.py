@@ -34,6 +34,8 @@ def machine(device: str = "cpu") -> dict:
     """What ran the job: core counts, CPU model, torch version and threads, GPU name if any."""
     import torch
 
+    from hecrl_agents.precision import native_bfloat16
+
     info = {
         "nproc": os.cpu_count(),
         "cores_available": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
@@ -42,6 +44,7 @@ def machine(device: str = "cpu") -> dict:
         "torch_threads": torch.get_num_threads(),
         "python": platform.python_version(),
         "device": device,
+        "native_bfloat16": native_bfloat16(torch.device(device).type),  # what precision="auto" picks
     }
     if device.startswith("cuda") and torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name()

@@ -41,6 +41,8 @@ def minutes(seconds: float | None) -> str:
 def machine_text(machine: dict) -> str:
     text = f"{machine.get('nproc')} cores, {machine.get('cpu')}, torch {machine.get('torch')}"
     text += f", {machine.get('torch_threads')} threads"
+    if "native_bfloat16" in machine:  # the CPU's bfloat16: the speed of precision="auto" depends on it
+        text += ", native bfloat16" if machine["native_bfloat16"] else ", no native bfloat16"
     return text + (f", {machine['gpu']}" if machine.get("gpu") else "")
 
 
