@@ -54,6 +54,16 @@ def _anchor(script: str) -> str:
     return re.sub(r"[^a-z0-9_ -]", "", script.lower()).replace(" ", "-")
 
 
+def native_bfloat16_text() -> str:
+    """Whether this CPU computes bfloat16 natively: the same model name covers machines with and without
+    it, and bfloat16 timings flip from faster to slower than float32 between them."""
+    try:
+        from hecrl_agents.precision import native_bfloat16
+    except ImportError:
+        return "unknown"
+    return "yes" if native_bfloat16("cpu") else "no"
+
+
 def machine_info(packages: tuple[str, ...] = ()) -> dict[str, str]:
     """Date, machine, Python and package versions, git commit and the exact command of this run."""
     git = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True, cwd=ROOT)
@@ -70,6 +80,7 @@ def machine_info(packages: tuple[str, ...] = ()) -> dict[str, str]:
         "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
         "nproc": str(os.cpu_count()),
         "CPU": cpu_model(),
+        "native bfloat16 (AMX or AVX512-BF16)": native_bfloat16_text(),
         "python": platform.python_version(),
         **versions,
         "MUJOCO_GL": os.environ.get("MUJOCO_GL", ""),

@@ -1,0 +1,190 @@
+"""Diagnosis (issue 17): does the EIT value network learn goal distances more slowly than the MLP, per update?
+
+In the PPP-Cube-1 ladder EC-IQL's V orders held-out states by steps-to-goal less well than GCIQL's at
+the same update count, and EC-IQL solves no task by 7,500 updates where GCIQL starts at about 10,000.
+This script takes the bootstrapping, the critic and the actor out of the question: it trains each
+agent's value network alone, by plain regression, on the hindsight value of the data's own trajectory,
+
+    V*(s_i, g = s_j) = -(1 - gamma^k) / (1 - gamma),   k = steps until g's success test first holds,
+
+on (i, j > i) pairs of the training episodes (j uniform, as policy goals are), with the agents' own
+normalisation, optimiser settings (Adam, lr 3e-4, batch 512) and bfloat16 autocast. Every
+``--every`` updates it scores V on held-out pairs with the training probes' metric (Spearman rank of V
+against minus the steps to the goal, on the pairs whose goal is not reached at the next step). If the
+EIT needs several times the updates of the MLP here too, the lag of the ladder is the network's
+per-update learning speed, not the IQL losses, the relabelling or the normalisation they share.
+
+    uv run python experiments/diagnostics/value_fit.py --dataset runs/datasets/ppp1-fb0e8e6b4254
+    uv run python experiments/diagnostics/value_fit.py --dataset DIR --methods ec-iql --lr 1e-3
+
+Writes ``results/diagnostics/value-fit.csv`` (one row per method, learning rate and score; rows of
+other settings are kept) and ``docs/results/diagnostics/value-fit.png`` (``--plot-only`` redraws it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from hecrl_agents.config import build_config
+from hecrl_agents.diagnostics import ProbePairs, _spearman, probe_pairs
+from hecrl_agents.train import build_agent
+from hecrl_data.dataset import Dataset
+
+PRESETS = {"gciql": "ppp-cube-state/gciql", "ec-iql": "ppp-cube-state/ec-iql"}
+FIELDS = ["method", "lr", "seed", "update", "val_rank", "val_rank_far", "val_mse", "train_mse", "seconds"]
+
+
+def hindsight_value(steps: np.ndarray, discount: float) -> np.ndarray:
+    """The discounted return of -1 per step until the goal holds, k steps ahead."""
+    return -(1.0 - discount ** steps.astype(np.float64)) / (1.0 - discount)
+
+
+def evaluate(agent, pairs: ProbePairs, targets: np.ndarray, chunk: int = 2048) -> dict[str, float]:
+    values = []
+    for start in range(0, len(targets), chunk):
+        rows = slice(start, start + chunk)
+        s, g = agent.prepare(pairs.observations[rows]), agent.prepare(pairs.goals[rows])
+        with torch.no_grad(), agent.autocast():
+            values.append(agent.value(s, g).float())
+    v = torch.cat(values).numpy().astype(np.float64)
+    far = pairs.steps_to_goal > 1
+    return {
+        "val_rank": _spearman(v, -pairs.steps_to_goal),
+        "val_rank_far": _spearman(v[far], -pairs.steps_to_goal[far]),
+        "val_mse": float(np.mean((v - targets) ** 2)),
+    }
+
+
+def fit(method: str, dataset: Dataset, train: ProbePairs, val: ProbePairs, args) -> list[dict]:
+    config = build_config(overrides=[f"preset={PRESETS[method]}", f"seed={args.seed}"])
+    torch.manual_seed(args.seed)
+    agent = build_agent(config, dataset, torch.device("cpu"))
+    lr = args.lr if args.lr is not None else config.iql.lr
+    optimiser = torch.optim.Adam(agent.value.parameters(), lr=lr)
+    discount = config.iql.discount
+    y_train = torch.as_tensor(hindsight_value(train.steps_to_goal, discount), dtype=torch.float32)
+    y_val = hindsight_value(val.steps_to_goal, discount)
+    s_all, g_all = agent.prepare(train.observations), agent.prepare(train.goals)
+    rng = np.random.default_rng(args.seed)
+    rows, clock, running = [], 0.0, []
+
+    def score(update: int) -> None:
+        row = {"method": method, "lr": lr, "seed": args.seed, "update": update, "seconds": round(clock, 1)}
+        row.update(evaluate(agent, val, y_val))
+        row["train_mse"] = float(np.mean(running)) if running else float("nan")
+        running.clear()
+        rows.append(row)
+
+    score(0)
+    for update in tqdm(range(1, args.updates + 1), desc=f"value fit {method}", unit="update"):
+        start = time.perf_counter()
+        idx = torch.as_tensor(rng.integers(0, len(y_train), size=args.batch_size))
+        with agent.autocast():
+            v = agent.value(s_all[idx], g_all[idx]).float()
+        loss = (v - y_train[idx]).square().mean()
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(agent.value.parameters(), config.iql.grad_clip)
+        optimiser.step()
+        clock += time.perf_counter() - start
+        running.append(loss.item())
+        if update % args.every == 0:
+            score(update)
+    return rows
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The CSV's rows with numbers as numbers."""
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    numeric = ("lr", "val_rank", "val_rank_far", "val_mse", "train_mse", "seconds")
+    return [{**r, "update": int(r["update"]), **{k: float(r[k]) for k in numeric}} for r in rows]
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for key in sorted({(r["method"], r["lr"]) for r in rows}):
+        mine = [r for r in rows if (r["method"], r["lr"]) == key]
+        label = f"{key[0]} (lr {key[1]:g})"
+        axes[0].plot([r["update"] for r in mine], [r["val_rank_far"] for r in mine], label=label)
+        line = axes[1].plot([r["update"] for r in mine], [r["val_mse"] for r in mine], label=label)[0]
+        axes[1].plot([r["update"] for r in mine[1:]], [r["train_mse"] for r in mine[1:]], ls="--",
+                     color=line.get_color(), label=f"{label}, training batches")
+    axes[0].set(xlabel="updates (V alone, regression)", ylabel="held-out rank, far pairs", ylim=(0, 1))
+    axes[1].set(xlabel="updates (V alone, regression)", ylabel="MSE to V* (solid: held-out)", yscale="log")
+    axes[0].legend()
+    axes[1].legend(fontsize=7)
+    fig.suptitle("Value network fitted to the hindsight value of the data's own trajectory")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dataset", help="a dataset directory (hecrl-collect / hecrl-sweep); required to fit")
+    parser.add_argument("--methods", default="gciql,ec-iql", help="comma-separated: gciql, ec-iql")
+    parser.add_argument("--updates", type=int, default=3000)
+    parser.add_argument("--every", type=int, default=250)
+    parser.add_argument("--batch-size", type=int, default=512)
+    parser.add_argument("--lr", type=float, default=None, help="default: the preset's (3e-4)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--pairs-per-episode", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="results/diagnostics/value-fit.csv")
+    parser.add_argument("--plot", default="docs/results/diagnostics/value-fit.png")
+    parser.add_argument("--plot-only", action="store_true", help="redraw the plot from --out, fit nothing")
+    args = parser.parse_args()
+    if args.plot_only:
+        plot(read_rows(Path(args.out)), Path(args.plot))
+        print(f"wrote {args.plot}")
+        return
+    methods = [m for m in args.methods.split(",") if m]
+    unknown = sorted(set(methods) - set(PRESETS))
+    if unknown:
+        parser.error(f"unknown methods {unknown}; choose from {sorted(PRESETS)}")
+    if args.dataset is None or not Path(args.dataset).is_dir():
+        parser.error(f"--dataset {args.dataset}: no such directory")
+    torch.set_num_threads(args.threads)
+    dataset = Dataset(args.dataset)
+    print("building pairs (steps to goal by the env's success test) ...")
+    train = probe_pairs(dataset, "train", args.pairs_per_episode, seed=args.seed)
+    val = probe_pairs(dataset, "val", 32, seed=0)  # the training probes' pairs
+    print(f"{len(train.steps_to_goal)} training pairs, {len(val.steps_to_goal)} held-out pairs")
+
+    out = Path(args.out)
+    kept = []
+    if out.exists():  # keep the rows of other (method, lr, seed) runs
+        with out.open() as f:
+            kept = [r for r in csv.DictReader(f)]
+    rows = []
+    for method in methods:
+        rows += fit(method, dataset, train, val, args)
+    done = {(r["method"], float(r["lr"]), int(r["seed"])) for r in rows}
+    kept = [r for r in kept if (r["method"], float(r["lr"]), int(r["seed"])) not in done]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(kept + rows)
+    plot(read_rows(out), Path(args.plot))
+    for r in rows:
+        if r["update"] % (4 * args.every) == 0 or r["update"] == args.updates:
+            print({k: (round(v, 3) if isinstance(v, float) and k != "lr" else v) for k, v in r.items()})
+    print(f"wrote {out} and {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
