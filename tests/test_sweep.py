@@ -203,6 +203,41 @@ def test_a_stopped_run_leaves_its_curve_so_far_and_the_report_says_so(tmp_path, 
     assert "In progress" not in (tmp_path / "pages/tiny.md").read_text()
 
 
+def test_a_partial_result_without_checkpoint_is_kept_unless_rerun(tmp_path, shared_data, monkeypatch, capsys):
+    """A fresh clone has the committed results/ but not runs/: the sweep must not restart such a run
+    from update 0 and overwrite its longer partial result, unless told to (--rerun)."""
+    import shutil
+
+    from hecrl_agents.train import Trainer
+
+    save = Trainer.save
+
+    def crash_at_20(self, name):
+        if self.step == 20:
+            raise KeyboardInterrupt
+        save(self, name)
+
+    monkeypatch.setattr(Trainer, "save", crash_at_20)
+    experiment = tiny(tmp_path, updates=30).read_text().replace("seeds = [0, 1]", "seeds = [0]")
+    path = tmp_path / "one-seed.toml"
+    path.write_text(experiment)
+    with pytest.raises(KeyboardInterrupt):
+        run_job(job(tmp_path, path, shared_data))
+    monkeypatch.setattr(Trainer, "save", save)
+    result = tmp_path / "results/one-seed/gciql/seed_0.json"
+    partial = result.read_text()
+    assert json.loads(partial)["budget"]["updates"] == 20
+    shutil.rmtree(tmp_path / "runs/one-seed/gciql")  # the checkpoints are gone
+    outcome = sweep(path, tmp_path, shared_data)
+    assert outcome.skipped == ["gciql-seed_0"] and not outcome.outcomes
+    assert result.read_text() == partial
+    said = capsys.readouterr().out
+    assert "1 partial with no checkpoint (kept)" in said and "stop at 20 updates" in said
+    assert "--rerun" in said
+    outcome = sweep(path, tmp_path, shared_data, rerun=True)
+    assert not outcome.failed and json.loads(result.read_text())["done"] is True
+
+
 def test_submitit_local_executor(tmp_path, shared_data):
     pytest.importorskip("submitit", reason="submitit is not installed (pip install 'hecrl-agents[slurm]')")
     from hecrl_agents.experiments.launchers import SlurmConfig

@@ -120,8 +120,13 @@ def plot(rows: list[dict], path: Path) -> None:
         label = f"{key[0]} (lr {key[1]:g})"
         axes[0].plot([r["update"] for r in mine], [r["val_rank_far"] for r in mine], label=label)
         line = axes[1].plot([r["update"] for r in mine], [r["val_mse"] for r in mine], label=label)[0]
-        axes[1].plot([r["update"] for r in mine[1:]], [r["train_mse"] for r in mine[1:]], ls="--",
-                     color=line.get_color(), label=f"{label}, training batches")
+        axes[1].plot(
+            [r["update"] for r in mine[1:]],
+            [r["train_mse"] for r in mine[1:]],
+            ls="--",
+            color=line.get_color(),
+            label=f"{label}, training batches",
+        )
     axes[0].set(xlabel="updates (V alone, regression)", ylabel="held-out rank, far pairs", ylim=(0, 1))
     axes[1].set(xlabel="updates (V alone, regression)", ylabel="MSE to V* (solid: held-out)", yscale="log")
     axes[0].legend()
@@ -134,7 +139,7 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", help="a dataset directory (hecrl-collect / hecrl-sweep); required to fit")
+    parser.add_argument("--dataset", help="a dataset directory (hecrl-collect, hecrl-sweep); needed to fit")
     parser.add_argument("--methods", default="gciql,ec-iql", help="comma-separated: gciql, ec-iql")
     parser.add_argument("--updates", type=int, default=3000)
     parser.add_argument("--every", type=int, default=250)

@@ -243,7 +243,7 @@ class ECDiffuser(RowActing, nn.Module):
         return (a + 1) / 2 * (self.action_high - self.action_low) + self.action_low
 
     def autocast(self):
-        """bfloat16 matmuls where ``precision`` resolves to bfloat16; attention runs in float32 (EntityAttention)."""
+        """bfloat16 matmuls where ``precision`` resolves to bfloat16; attention runs in float32."""
         enabled = resolve_precision(self.config.precision, self.device) == "bfloat16"
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
 

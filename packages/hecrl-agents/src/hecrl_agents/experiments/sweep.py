@@ -56,7 +56,8 @@ class SweepConfig:
     device: str = "cpu"
     """cpu or cuda, for every job."""
     rerun: bool = False
-    """Redo runs whose results already exist (an existing run directory still resumes)."""
+    """Redo runs whose results already exist, and partial results whose checkpoints are gone (those are
+    otherwise kept: a fresh clone has results/ but not runs/); an existing run directory still resumes."""
     dry_run: bool = False
     """List the jobs and which are finished, run nothing."""
     report: bool = False
@@ -137,6 +138,18 @@ def is_finished(experiment, run: resolve.Run, results_dir: str | Path) -> bool:
     return True
 
 
+def stranded_updates(experiment, run: resolve.Run, results_dir: str | Path) -> int | None:
+    """The updates a partial result of ``run`` holds when its run directory has no checkpoint to resume
+    them from (a fresh clone or machine: results/ is committed, runs/ is not), else None. Running it
+    would start again from update 0 and overwrite that result with shorter ones as it goes."""
+    path, _ = result_paths(results_dir, experiment.name, run.method, run.seed)
+    if not path.is_file() or (run.run_dir / "checkpoints" / "latest.pt").is_file():
+        return None
+    result = read_result(path)
+    updates = (result.get("budget") or {}).get("updates") or 0
+    return None if result.get("done") or not updates else int(updates)
+
+
 def describe(experiment, runs: list[resolve.Run]) -> dict:
     """The resolved sweep, for --print-config."""
     return {
@@ -191,15 +204,27 @@ def run_sweep(config: SweepConfig) -> SweepOutcome:
 
     experiment, runs, datasets_dir = plan(config)
     finished = [] if config.rerun else [r for r in runs if is_finished(experiment, r, config.results_dir)]
-    pending = [r for r in runs if r not in finished]
+    stranded = {r.run_dir: stranded_updates(experiment, r, config.results_dir) for r in runs}
+    if config.rerun:
+        stranded = {}
+    kept = [r for r in runs if r not in finished and stranded.get(r.run_dir)]
+    pending = [r for r in runs if r not in finished and r not in kept]
     jobs, threads = jobs_and_threads(config, runs=len(pending))
     label = lambda r: f"{r.method}-seed_{r.seed}"  # noqa: E731
     say(
-        f"{experiment.name}: {len(runs)} runs, {len(finished)} finished (skipped), {len(pending)} to run; "
+        f"{experiment.name}: {len(runs)} runs, {len(finished)} finished (skipped), "
+        + (f"{len(kept)} partial with no checkpoint (kept), " if kept else "")
+        + f"{len(pending)} to run; "
         f"{config.launcher} launcher, {jobs or 'unlimited'} job(s) x {threads} thread(s)"
     )
     for run in finished:
         say(f"  finished: {label(run)} (results in {config.results_dir}/{experiment.name}/{run.method})")
+    for run in kept:
+        say(
+            f"  kept: {label(run)}: its results stop at {stranded[run.run_dir]:,} updates and {run.run_dir} "
+            "has no checkpoint to resume them from; running it would start again from update 0 and "
+            "replace them (--rerun does that)"
+        )
     common = dict(
         experiment=str(experiment.path),
         threads=threads,
@@ -221,13 +246,13 @@ def run_sweep(config: SweepConfig) -> SweepOutcome:
     if config.dry_run:
         for spec in data_specs + run_specs:
             say(f"  would run: {spec.name}")
-        return SweepOutcome([label(r) for r in runs], [label(r) for r in finished], [])
+        return SweepOutcome([label(r) for r in runs], [label(r) for r in finished + kept], [])
     launcher = make_launcher(config, jobs, threads, Path(config.runs_dir) / experiment.name / "jobs")
     outcomes = launcher.run(data_specs) if data_specs else []
     if any(not o.ok for o in outcomes):
         failed = ", ".join(o.job for o in outcomes if not o.ok)
         say(f"dataset job(s) failed ({failed}); no run started")
-        return SweepOutcome([label(r) for r in runs], [label(r) for r in finished], outcomes)
+        return SweepOutcome([label(r) for r in runs], [label(r) for r in finished + kept], outcomes)
     outcomes += launcher.run(run_specs) if run_specs else []
     if config.report:
         from hecrl_agents.experiments.report import ReportConfig, write_report
@@ -235,4 +260,4 @@ def run_sweep(config: SweepConfig) -> SweepOutcome:
         write_report(
             ReportConfig(paths=[str(Path(config.results_dir) / experiment.name)], pages_dir=config.pages_dir)
         )
-    return SweepOutcome([label(r) for r in runs], [label(r) for r in finished], outcomes)
+    return SweepOutcome([label(r) for r in runs], [label(r) for r in finished + kept], outcomes)
