@@ -199,3 +199,18 @@ def test_index_keeps_hand_written_notes(tmp_path):
     write_index(summaries, PaperResults.empty(), index, tmp_path / "pages", 0.5)
     assert read_notes(index)["summary"].startswith("GCIQL learns here.")
     assert json.dumps(read_notes(index)).count("GCIQL learns here.") == 1
+
+
+def test_seeds_stopped_at_different_updates_are_compared_at_their_common_budget():
+    from hecrl_agents.experiments.summary import MethodSummary
+
+    def result(seed, successes):
+        evaluations = [{"step": 10 * (k + 1), "success": v} for k, v in enumerate(successes)]
+        return {"seed": seed, "evaluations": evaluations, "final": evaluations[-1]}
+
+    method = MethodSummary("gciql", "GCIQL", None, {}, [result(0, [0.1, 0.5, 0.9]), result(1, [0.1, 0.3])])
+    assert method.common_step() == 20
+    assert method.final_values("success") == [0.5, 0.3]  # not 0.9 from a longer run beside 0.3
+    assert method.final("success").mean == pytest.approx(40.0)
+    same = MethodSummary("gciql", "GCIQL", None, {}, [result(0, [0.1, 0.5]), result(1, [0.2, 0.3])])
+    assert same.common_step() is None and same.final_values("success") == [0.5, 0.3]

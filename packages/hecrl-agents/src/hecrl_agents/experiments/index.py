@@ -16,6 +16,7 @@ from hecrl_agents.experiments.pages import (
     BUDGET_NOTE,
     METRIC_NAMES,
     budget_row,
+    common_budget_text,
     md_table,
     page_paths,
     paper_cell,
@@ -94,7 +95,9 @@ def _experiment_section(summary: ExperimentSummary, paper: PaperResults, page: s
                 [{s: v / 100 for s, v in c.items()} for c in curves], threshold
             ).text()
         b = method.budget()
-        budget = f"{b['updates']:,} updates, {b['transitions']:,} transitions, {b['eval_episodes']} episodes"
+        step = method.common_step()
+        updates = f"{b['updates']:,} updates" if step is None else common_budget_text(step, b)
+        budget = f"{updates}, {b['transitions']:,} transitions, {b['eval_episodes']} episodes"
         rows.append([method.label, ours, paper_cell(paper, summary, method)[0], crossing, budget])
     header = ["method", f"ours: {name}", "paper", f"updates to {threshold:.0%}", "budget"]
     text = f"## {summary.title}\n\n`{summary.name}`, row {summary.row}: "

@@ -131,14 +131,26 @@ def _final_section(summary: ExperimentSummary, paper: PaperResults, assets: Path
         rows.append([f"ours: {METRIC_NAMES.get(key, key)}", *cells])
     rows.append(["paper", *[paper_cell(paper, summary, m)[0] for m in methods]])
     write_csv(assets / "final.csv", CSV_HEADER, csv_rows)
+    common = [f"{m.label} at {m.common_step():,}" for m in methods if m.common_step() is not None]
+    where = "at the last evaluation"
+    if common:
+        where += (
+            " (where a method's seeds stopped at different updates, at the last evaluation all of them "
+            "reached: " + ", ".join(common) + " updates)"
+        )
     return (
         "## Final checkpoint\n\n"
-        "Mean ± std over seeds [stratified-bootstrap 95% interval], at the last evaluation.\n\n"
+        f"Mean ± std over seeds [stratified-bootstrap 95% interval], {where}.\n\n"
         + md_table(header, rows)
         + progress_note(methods)
         + "\nAs CSV: [final.csv]("
         + f"{assets.name}/final.csv)\n"
     )
+
+
+def common_budget_text(step: int, budget: dict) -> str:
+    """'15,000 updates (all 3 seeds; the longest 25,000)' for seeds stopped at different updates."""
+    return f"{step:,} updates (all {budget['seeds']} seeds; the longest {budget['updates']:,})"
 
 
 def progress_note(methods: list[MethodSummary]) -> str:

@@ -73,8 +73,26 @@ class MethodSummary:
             for r in self.unfinished
         )
 
+    def common_step(self) -> int | None:
+        """Where seeds stopped at different updates (runs in progress), the last evaluation all of them
+        reached: their headline numbers are taken there, so that one budget is compared. None when every
+        seed ends at the same evaluation (the headline is each seed's final one)."""
+        steps = [[int(e["step"]) for e in r.get("evaluations", [])] for r in self.results]
+        if len(steps) < 2 or not all(steps) or len({s[-1] for s in steps}) == 1:
+            return None
+        shared = set(steps[0]).intersection(*steps[1:])
+        return max(shared) if shared else None
+
     def final_values(self, metric: str) -> list[float]:
-        return [float(r["final"][metric]) for r in self.results if metric in r.get("final", {})]
+        step = self.common_step()
+        if step is None:
+            return [float(r["final"][metric]) for r in self.results if metric in r.get("final", {})]
+        return [
+            float(e[metric])
+            for r in self.results
+            for e in r["evaluations"]
+            if int(e["step"]) == step and metric in e
+        ]
 
     def final(self, metric: str) -> Aggregate | None:
         values = self.final_values(metric)
