@@ -157,20 +157,26 @@ def test_an_interrupted_run_resumes_and_keeps_its_clock(tmp_path, shared_data):
         run_job(job(tmp_path, more_episodes, shared_data))
 
 
-def test_a_stopped_run_leaves_its_curve_so_far_and_the_report_says_so(tmp_path, shared_data, monkeypatch):
-    """A run killed after its second evaluation (before that checkpoint is saved) has a result with
-    done: false, its two evaluations and the updates done; the page says it is in progress; the sweep
-    then resumes it from the first checkpoint and finishes it."""
+def crash_before_saving(monkeypatch, step: int):
+    """Make a training run stop (KeyboardInterrupt) instead of saving its checkpoint at ``step``
+    (``monkeypatch.undo()`` puts the real ``Trainer.save`` back)."""
     from hecrl_agents.train import Trainer
 
     save = Trainer.save
 
-    def crash_at_20(self, name):
-        if self.step == 20:
+    def crash(self, name):
+        if self.step == step:
             raise KeyboardInterrupt
         save(self, name)
 
-    monkeypatch.setattr(Trainer, "save", crash_at_20)
+    monkeypatch.setattr(Trainer, "save", crash)
+
+
+def test_a_stopped_run_leaves_its_curve_so_far_and_the_report_says_so(tmp_path, shared_data, monkeypatch):
+    """A run killed after its second evaluation (before that checkpoint is saved) has a result with
+    done: false, its two evaluations and the updates done; the page says it is in progress; the sweep
+    then resumes it from the first checkpoint and finishes it."""
+    crash_before_saving(monkeypatch, step=20)
     experiment = tiny(tmp_path, updates=30)
     with pytest.raises(KeyboardInterrupt):
         run_job(job(tmp_path, experiment, shared_data))
@@ -194,7 +200,7 @@ def test_a_stopped_run_leaves_its_curve_so_far_and_the_report_says_so(tmp_path, 
     page = (tmp_path / "probed-pages/tiny.md").read_text()
     assert "| GCIQL | 10 | 0.500 | 0.000 |" in page and "| GCIQL | 20 | 0.600 | 0.000 |" in page
     assert (tmp_path / "probed-pages/tiny/probes.png").read_bytes()[:4] == b"\x89PNG"
-    monkeypatch.setattr(Trainer, "save", save)
+    monkeypatch.undo()  # the real Trainer.save again
     run_job(job(tmp_path, experiment, shared_data))
     done = json.loads((tmp_path / "results/tiny/gciql/seed_0.json").read_text())
     assert done["done"] is True and [e["step"] for e in done["evaluations"]] == [10, 20, 30]
@@ -208,22 +214,13 @@ def test_a_partial_result_without_checkpoint_is_kept_unless_rerun(tmp_path, shar
     from update 0 and overwrite its longer partial result, unless told to (--rerun)."""
     import shutil
 
-    from hecrl_agents.train import Trainer
-
-    save = Trainer.save
-
-    def crash_at_20(self, name):
-        if self.step == 20:
-            raise KeyboardInterrupt
-        save(self, name)
-
-    monkeypatch.setattr(Trainer, "save", crash_at_20)
+    crash_before_saving(monkeypatch, step=20)
     experiment = tiny(tmp_path, updates=30).read_text().replace("seeds = [0, 1]", "seeds = [0]")
     path = tmp_path / "one-seed.toml"
     path.write_text(experiment)
     with pytest.raises(KeyboardInterrupt):
         run_job(job(tmp_path, path, shared_data))
-    monkeypatch.setattr(Trainer, "save", save)
+    monkeypatch.undo()  # the real Trainer.save again
     result = tmp_path / "results/one-seed/gciql/seed_0.json"
     partial = result.read_text()
     assert json.loads(partial)["budget"]["updates"] == 20
