@@ -2,10 +2,10 @@
 
 ``"auto"`` (the default) picks bfloat16 autocast only where the hardware computes bfloat16 natively:
 CUDA devices that support it, and CPUs with AMX or AVX512-BF16. Elsewhere bfloat16 is emulated and
-slower than float32, not faster: on a 2-core AVX-512 Xeon without AMX a 512 x 512 matmul took 4.5x as
-long in bfloat16 as in float32 (1 thread), and a GCIQL update about 5x (2026-12-16; where AMX is
-present the same update is about 1.5x faster in bfloat16, docs/benchmarks.md). So a fixed bfloat16
-default made every run on such a CPU several times slower.
+slower than float32, not faster: on a 2-core AVX-512 Xeon without AMX a GCIQL update took 2.6x as long
+in bfloat16 as in float32 and an EC-IQL update 2.0x (2026-12-16, bench_agents.py / bench_ec_agents.py
+--quick, 2 threads); where AMX is present the same GCIQL update is about 1.5x faster in bfloat16
+(docs/benchmarks.md). So a fixed bfloat16 default made every run on such a CPU 2-2.6x slower.
 """
 
 from __future__ import annotations
