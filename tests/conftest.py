@@ -5,7 +5,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 # Importing triton (which torch's optimisers pull in lazily, through torch._dynamo) after Mesa's EGL
-# driver is loaded crashes the process; hecrl_agents imports it up front, so import it first here.
+# driver is loaded crashes the process; hecrl_agents imports triton up front, so import it first here.
 import hecrl_agents  # noqa: E402, F401
 from hecrl_agents.malloc import tune_malloc  # noqa: E402
 
