@@ -195,13 +195,21 @@ def _checkpoint(path: Path) -> Path:
 def test_interrupted_hecrl_eval_leaves_no_worker(kill, tmp_path):
     """Ctrl-C reaches the terminal's whole process group; a kill only hecrl-eval itself."""
     checkpoint = _checkpoint(tmp_path / "a.pt")
-    command = [sys.executable, "-m", "hecrl_agents.cli.eval", "--checkpoint", str(checkpoint)]
-    command += ["--out", str(tmp_path / "eval"), "--eval.episodes", "4", "--eval.max-steps", "1000000"]
-    command += ["--eval.num-envs", "2", "--eval.videos", "0"]
+    # -X faulthandler: should it hang, SIGABRT makes it print every thread's Python stack (below)
+    command = [sys.executable, "-X", "faulthandler", "-m", "hecrl_agents.cli.eval", "--checkpoint"]
+    command += [str(checkpoint), "--out", str(tmp_path / "eval"), "--eval.episodes", "4"]
+    command += ["--eval.max-steps", "1000000", "--eval.num-envs", "2", "--eval.videos", "0"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen(
-        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True
-    )
+    # A test run started in the background by a shell (`pytest &`, nohup) inherits Ctrl-C ignored, and so
+    # would hecrl-eval (rightly: a background job is not to be interrupted): start it with SIGINT handled,
+    # as a terminal's foreground job has it (a handled signal is reset to the default on exec).
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        process = subprocess.Popen(
+            command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True
+        )
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     try:
         deadline = time.monotonic() + 240
         while len(workers := child_pids(process.pid)) < 2:
@@ -213,7 +221,12 @@ def test_interrupted_hecrl_eval_leaves_no_worker(kill, tmp_path):
             os.killpg(process.pid, signal.SIGINT)
         else:
             process.send_signal(kill)
-        process.wait(timeout=60)
+        try:
+            process.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # show where it hangs
+            process.send_signal(signal.SIGABRT)
+            stacks = process.communicate(timeout=30)[1].decode(errors="replace")
+            pytest.fail(f"hecrl-eval did not exit within 60 s of {kill.name}; its stacks:\n{stacks[-6000:]}")
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)

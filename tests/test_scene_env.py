@@ -202,6 +202,7 @@ def test_pressing_a_button_toggles_its_lock():
     assert np.abs(env.render_views()[0].astype(int) - locked).sum(axis=-1).astype(bool).sum() > 10
 
 
+@pytest.mark.slow  # up to 12 episodes of 1000 steps (about 1.5 min on 2 cores)
 def test_collector_does_every_subtask_type():
     env = gym.make("HECRL/Scene-v0", mode="data_collection", max_episode_steps=1000)
     completed = Counter()

@@ -235,6 +235,7 @@ def test_a_partial_result_without_checkpoint_is_kept_unless_rerun(tmp_path, shar
     assert not outcome.failed and json.loads(result.read_text())["done"] is True
 
 
+@pytest.mark.slow  # about a minute; the local launcher's sweep test covers the sweep itself
 def test_submitit_local_executor(tmp_path, shared_data):
     pytest.importorskip("submitit", reason="submitit is not installed (pip install 'hecrl-agents[slurm]')")
     from hecrl_agents.experiments.launchers import SlurmConfig
