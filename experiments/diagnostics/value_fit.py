@@ -16,6 +16,9 @@ per-update learning speed, not the IQL losses, the relabelling or the normalisat
 
     uv run python experiments/diagnostics/value_fit.py --dataset runs/datasets/ppp1-fb0e8e6b4254
     uv run python experiments/diagnostics/value_fit.py --dataset DIR --methods ec-iql --lr 1e-3
+    uv run python experiments/diagnostics/value_fit.py --dataset runs/datasets/ppp3-... --updates 4000 \
+        --seed 0|1 --out results/diagnostics/value-fit-ppp-cube-3.csv \
+        --plot docs/results/diagnostics/value-fit-ppp-cube-3.png
 
 Writes ``results/diagnostics/value-fit.csv`` (one row per method, learning rate and score; rows of
 other settings are kept) and ``docs/results/diagnostics/value-fit.png`` (``--plot-only`` redraws it).
@@ -105,19 +108,21 @@ def read_rows(path: Path) -> list[dict]:
     with path.open() as f:
         rows = list(csv.DictReader(f))
     numeric = ("lr", "val_rank", "val_rank_far", "val_mse", "train_mse", "seconds")
-    return [{**r, "update": int(r["update"]), **{k: float(r[k]) for k in numeric}} for r in rows]
+    ints = {"update": int, "seed": int}
+    return [{**r, **{k: f(r[k]) for k, f in ints.items()}, **{k: float(r[k]) for k in numeric}} for r in rows]
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], path: Path, env: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for key in sorted({(r["method"], r["lr"]) for r in rows}):
-        mine = [r for r in rows if (r["method"], r["lr"]) == key]
-        label = f"{key[0]} (lr {key[1]:g})"
+    seeds = {r["seed"] for r in rows}
+    for key in sorted({(r["method"], r["lr"], r["seed"]) for r in rows}):
+        mine = [r for r in rows if (r["method"], r["lr"], r["seed"]) == key]
+        label = f"{key[0]} (lr {key[1]:g}" + (f", seed {key[2]})" if len(seeds) > 1 else ")")
         axes[0].plot([r["update"] for r in mine], [r["val_rank_far"] for r in mine], label=label)
         line = axes[1].plot([r["update"] for r in mine], [r["val_mse"] for r in mine], label=label)[0]
         axes[1].plot(
@@ -131,7 +136,8 @@ def plot(rows: list[dict], path: Path) -> None:
     axes[1].set(xlabel="updates (V alone, regression)", ylabel="MSE to V* (solid: held-out)", yscale="log")
     axes[0].legend()
     axes[1].legend(fontsize=7)
-    fig.suptitle("Value network fitted to the hindsight value of the data's own trajectory")
+    title = "Value network fitted to the hindsight value of the data's own trajectory"
+    fig.suptitle(f"{title} ({env})" if env else title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -151,9 +157,10 @@ def main() -> None:
     parser.add_argument("--out", default="results/diagnostics/value-fit.csv")
     parser.add_argument("--plot", default="docs/results/diagnostics/value-fit.png")
     parser.add_argument("--plot-only", action="store_true", help="redraw the plot from --out, fit nothing")
+    parser.add_argument("--env-label", default="", help="the plot title's env (default: the dataset's)")
     args = parser.parse_args()
     if args.plot_only:
-        plot(read_rows(Path(args.out)), Path(args.plot))
+        plot(read_rows(Path(args.out)), Path(args.plot), args.env_label)
         print(f"wrote {args.plot}")
         return
     methods = [m for m in args.methods.split(",") if m]
@@ -184,7 +191,8 @@ def main() -> None:
         writer = csv.DictWriter(f, fieldnames=FIELDS)
         writer.writeheader()
         writer.writerows(kept + rows)
-    plot(read_rows(out), Path(args.plot))
+    env = args.env_label or str(dataset.metadata.get("env_id", "")).split(":")[-1]
+    plot(read_rows(out), Path(args.plot), env)
     for r in rows:
         if r["update"] % (4 * args.every) == 0 or r["update"] == args.updates:
             print({k: (round(v, 3) if isinstance(v, float) and k != "lr" else v) for k, v in r.items()})
