@@ -108,8 +108,10 @@ def read_rows(path: Path) -> list[dict]:
     with path.open() as f:
         rows = list(csv.DictReader(f))
     numeric = ("lr", "val_rank", "val_rank_far", "val_mse", "train_mse", "seconds")
-    ints = {"update": int, "seed": int}
-    return [{**r, **{k: f(r[k]) for k, f in ints.items()}, **{k: float(r[k]) for k in numeric}} for r in rows]
+    return [
+        {**r, "update": int(r["update"]), "seed": int(r["seed"]), **{k: float(r[k]) for k in numeric}}
+        for r in rows
+    ]
 
 
 def plot(rows: list[dict], path: Path, env: str = "") -> None:
