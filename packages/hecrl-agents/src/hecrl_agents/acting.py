@@ -16,6 +16,27 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+# Subgoals per episode where the config leaves it to the episode limit and no limit is known: the
+# reference's value for its 1000-step cube episodes (../shared/spec/agents.md 5.4).
+DEFAULT_NUM_SUBGOALS = 32
+
+
+def subgoal_budget(episode_limit: int, interval: int) -> int:
+    """How many subgoals an episode of ``episode_limit`` steps gets, one every ``interval`` steps. The
+    reference leaves the final 100 steps (episodes under 1000 steps) or 200 steps to head for the goal
+    itself (spec 5.4: 500 -> 16, 800 -> 28, 1000 -> 32, 1200 -> 40, 1500 -> 52, 2000 -> 72 at 25 steps
+    a subgoal; Scene 1000 -> 16 at 50); episodes under 500 steps keep their final fifth for the goal."""
+    if episode_limit < 1 or interval < 1:
+        raise ValueError(f"episode_limit={episode_limit} and interval={interval} must both be >= 1")
+    final = min(100 if episode_limit < 1000 else 200, episode_limit // 5)
+    return (episode_limit - final) // interval
+
+
+def num_subgoals(configured: int | None) -> int:
+    """The subgoal budget to act with: the configured one, else DEFAULT_NUM_SUBGOALS (evaluate() sets an
+    unconfigured budget from the env's episode limit for the evaluation)."""
+    return DEFAULT_NUM_SUBGOALS if configured is None else configured
+
 
 def episode_seed(seed: int, episode: int) -> int:
     """A 64-bit seed for (``seed``, ``episode``), well mixed: neighbouring episodes get unrelated streams."""

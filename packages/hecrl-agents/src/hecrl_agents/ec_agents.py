@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from hecrl_agents.acting import num_subgoals
 from hecrl_agents.diffusion import DiffuserConfig, SubgoalDiffuser
 from hecrl_agents.eit import EITActor, EITConfig, EITSubgoalActor, EITTwinQ, EITValue
 from hecrl_agents.iql import FUSED_ADAM, GCIQL, IQLConfig, _step, to_floats
@@ -51,8 +52,9 @@ class SGIQLConfig:
     """T_sg: a new subgoal every this many steps."""
     reachability_threshold: float = -30.0
     """R: candidates with V(s, g~) below this are filtered out (value units, about -steps)."""
-    num_subgoals: int = 32
-    """Subgoals per episode; afterwards the agent heads for the goal itself."""
+    num_subgoals: int | None = None
+    """Subgoals per episode; afterwards the agent heads for the goal itself. None: from the evaluation
+    env's episode limit (hecrl_agents.acting.subgoal_budget: 16 for 500 steps, 32 for 1000)."""
     use_filter: bool = True
     """Reachability filter and goal fallback (False: the Max Value ablation)."""
     disable_subgoals: bool = False
@@ -70,7 +72,7 @@ class SGIQLConfig:
         for name in ("num_samples", "subgoal_interval"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.num_subgoals < 0:
+        if self.num_subgoals is not None and self.num_subgoals < 0:
             raise ValueError(f"num_subgoals must be >= 0, got {self.num_subgoals}")
         if self.sample_seed < 0:
             raise ValueError(f"sample_seed must be >= 0, got {self.sample_seed}")
@@ -294,7 +296,7 @@ class ECSGIQL(ECIQL):
         refresh = np.flatnonzero(t % cfg.subgoal_interval == 0)
         self.last_selection = {}
         if len(refresh):
-            use_goal = cfg.disable_subgoals | (count[refresh] >= cfg.num_subgoals)
+            use_goal = cfg.disable_subgoals | (count[refresh] >= num_subgoals(cfg.num_subgoals))
             subgoal[torch.as_tensor(refresh, device=s.device)] = g[torch.as_tensor(refresh, device=s.device)]
             generate = refresh[~use_goal]
             if len(generate):

@@ -19,10 +19,12 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from hecrl_agents.acting import num_subgoals, subgoal_budget
 from hecrl_agents.config import ConfigError, EvalConfig, set_key
 from hecrl_agents.episodes import EpisodeVector, cpu_count, env_creator
 from hecrl_data.eval_envs import EpisodePlan
@@ -73,16 +75,55 @@ def evaluate(
         config.start_method,
         config.worker_timeout,
     )
-    with vector, policy_threads(config.policy_threads):
+    limit = episode_limit(env_id, kwargs)
+    with vector, policy_threads(config.policy_threads), subgoals_for_episode_limit(agent, limit) as budget:
         policy = VectorPolicy(agent, vector, encoder, encoder_checkpoint)
         per_episode = run_episodes(vector, policy, config.episodes)
     seconds = time.perf_counter() - started
     metrics = summarise(per_episode, tasks)
     metrics.update(num_envs=num_envs, eval_seconds=seconds, episodes_per_second=len(per_episode) / seconds)
+    if budget is not None:
+        metrics["num_subgoals"] = budget
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "metrics.json").write_text(json.dumps({"mean": metrics, "episodes": per_episode}, indent=2))
     return metrics
+
+
+def episode_limit(env_id: str, kwargs: dict) -> int | None:
+    """The evaluation episodes' step limit: ``max_episode_steps`` in the kwargs, else the registered one."""
+    if kwargs.get("max_episode_steps"):
+        return int(kwargs["max_episode_steps"])
+    env_creator(env_id)  # registers a ``module:ID`` env
+    return gym.spec(env_id.rpartition(":")[2]).max_episode_steps
+
+
+def subgoal_schedule(agent):
+    """(settings, interval key) of an agent that acts toward subgoals on a schedule (HIQL, EC-SGIQL)."""
+    if hasattr(agent, "sgiql"):
+        return agent.sgiql, "subgoal_interval"
+    if hasattr(agent, "goal_actor"):
+        return agent.config, "subgoal_steps"
+    return None, None
+
+
+@contextmanager
+def subgoals_for_episode_limit(agent, limit: int | None):
+    """Yields the subgoal budget the evaluation acts with (None: the agent has no subgoals). A budget the
+    agent's settings leave open (``num_subgoals`` None) is set from the episode limit for the evaluation
+    (hecrl_agents.acting.subgoal_budget: the last 100-200 steps head for the goal, as the reference's)."""
+    settings, interval = subgoal_schedule(agent)
+    if settings is None:
+        yield None
+        return
+    if settings.num_subgoals is not None or limit is None:
+        yield num_subgoals(settings.num_subgoals)
+        return
+    settings.num_subgoals = subgoal_budget(limit, getattr(settings, interval))
+    try:
+        yield settings.num_subgoals
+    finally:
+        settings.num_subgoals = None
 
 
 def evaluation_env(env_id: str, env_kwargs: dict, max_steps: int | None) -> tuple[dict, tuple[int, ...]]:
@@ -253,10 +294,18 @@ VARIANTS = {  # EC-SGIQL test-time ablations (../shared/spec/agents.md 5.2)
 }
 
 
+HIQL_TEST_TIME = ("iql.subgoal_steps", "iql.num_subgoals")
+
+
 def apply_overrides(agent, config: EvalConfig, overrides: dict) -> None:
-    """EvalConfig keys, and ``sgiql.*`` test-time keys of an EC-SGIQL agent (e.g. sgiql.num_samples=64)."""
+    """EvalConfig keys, ``sgiql.*`` test-time keys of an EC-SGIQL agent (e.g. sgiql.num_samples=64) and
+    HIQL's subgoal schedule (iql.subgoal_steps, iql.num_subgoals)."""
     for key, value in overrides.items():
-        if key.startswith("sgiql."):
+        if key in HIQL_TEST_TIME:
+            if not hasattr(agent, "goal_actor") or hasattr(agent, "sgiql"):
+                raise ConfigError(f"{key}: only a HIQL checkpoint has this subgoal schedule")
+            set_key(agent.config, key.removeprefix("iql."), value)
+        elif key.startswith("sgiql."):
             sgiql = getattr(agent, "sgiql", None)
             if sgiql is None:
                 raise ConfigError(

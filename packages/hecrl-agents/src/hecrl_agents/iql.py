@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hecrl_agents.acting import RowActing
+from hecrl_agents.acting import RowActing, num_subgoals
 from hecrl_agents.networks import Actor, GoalActor, TwinQ, ValueNet
 from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_agents.precision import resolve_precision
@@ -64,8 +64,9 @@ class IQLConfig:
     """Hidden layers per network."""
     subgoal_steps: int = 25
     """HIQL, test time: a new subgoal every this many steps (T_sg)."""
-    num_subgoals: int = 32
-    """HIQL, test time: after this many subgoals the agent heads for the goal itself."""
+    num_subgoals: int | None = None
+    """HIQL, test time: after this many subgoals the agent heads for the goal itself. None: from the
+    evaluation env's episode limit (hecrl_agents.acting.subgoal_budget: 16 for 500 steps, 32 for 1000)."""
 
 
 def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float) -> torch.Tensor:
@@ -351,7 +352,7 @@ class HIQL(GCIQL):
         index = torch.as_tensor(rows, device=s.device)
         t = self._t[rows]
         subgoal = self._subgoal_rows(g)[index]
-        finished = t >= cfg.subgoal_steps * cfg.num_subgoals
+        finished = t >= cfg.subgoal_steps * num_subgoals(cfg.num_subgoals)
         refresh = (t % cfg.subgoal_steps == 0) & ~finished
         with self.autocast():
             if refresh.any():  # one batched call for the rows whose subgoal is due

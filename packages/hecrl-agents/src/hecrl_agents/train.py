@@ -136,8 +136,14 @@ TEST_TIME_SGIQL = (
 )
 
 
+# HIQL settings that only shape its test-time subgoal schedule: free to change when a run resumes.
+TEST_TIME_IQL = ("subgoal_steps", "num_subgoals")
+
+
 def _training_settings(config: dict, free: tuple[str, ...]) -> dict:
     out = {k: v for k, v in config.items() if k not in free}
+    if isinstance(out.get("iql"), dict):
+        out["iql"] = {k: v for k, v in out["iql"].items() if k not in TEST_TIME_IQL}
     if isinstance(out.get("sgiql"), dict):
         out["sgiql"] = {k: v for k, v in out["sgiql"].items() if k not in TEST_TIME_SGIQL}
     return out

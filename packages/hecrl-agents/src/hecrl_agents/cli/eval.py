@@ -2,10 +2,11 @@
 
     hecrl-eval --checkpoint RUN/checkpoints/best.pt [--eval.episodes 100] [--variant ec-iql]
     hecrl-eval --checkpoint RUN/checkpoints/best.pt --sgiql.num-samples 64     EC-SGIQL test-time keys
+    hecrl-eval --checkpoint RUN/checkpoints/best.pt --iql.num-subgoals 16      HIQL's subgoal schedule
     hecrl-eval --checkpoint RUN/checkpoints/best.pt --factoredness 400         the paper's Table 4
     hecrl-eval --checkpoint RUN/checkpoints/best.pt --sweep 1 2 3 4 5 6        other object counts
 
-The eval.* and sgiql.* defaults are the checkpoint's own (``--checkpoint FILE --help`` shows them),
+The eval.*, sgiql.* and iql.* defaults are the checkpoint's own (``--checkpoint FILE --help`` shows them),
 with --variant applied; only the flags given change them.
 """
 
@@ -21,13 +22,16 @@ import torch
 from hecrl_agents.cli.common import fail
 from hecrl_agents.config import ConfigError, EvalConfig, config_from_dict
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL, SGIQLConfig, combine
-from hecrl_agents.evaluate import VARIANTS, apply_overrides, evaluate
+from hecrl_agents.evaluate import HIQL_TEST_TIME, VARIANTS, apply_overrides, evaluate
+from hecrl_agents.iql import IQLConfig
 from hecrl_agents.malloc import tune_malloc
 from hecrl_agents.train import TEST_TIME_SGIQL, load_agent
 from hecrl_data.cli.command import as_instance, only_keys, parse
 
 Variant = Literal["ours", "max-value", "random-sample", "ec-iql"]
 TestTimeSGIQL = only_keys(SGIQLConfig, TEST_TIME_SGIQL)
+TEST_TIME_IQL = tuple(key.removeprefix("iql.") for key in HIQL_TEST_TIME)
+TestTimeIQL = only_keys(IQLConfig, TEST_TIME_IQL)
 
 
 @dataclass
@@ -56,6 +60,9 @@ class EvalCommand:
     """Evaluation settings (defaults: the checkpoint's)."""
     sgiql: TestTimeSGIQL = field(default_factory=TestTimeSGIQL)
     """EC-SGIQL test-time subgoal selection (defaults: the checkpoint's, then --variant's)."""
+    iql: TestTimeIQL = field(default_factory=TestTimeIQL)
+    """HIQL's test-time subgoal schedule (defaults: the checkpoint's; num_subgoals None: from the episode
+    limit)."""
 
 
 def load(checkpoint: str, device: str, subgoal_checkpoint: str | None, variant: str | None):
@@ -104,6 +111,9 @@ def parse_eval(argv: list[str] | None = None):
             variant=variant,
             eval=config_from_dict(saved["config"]).eval,
             sgiql=TestTimeSGIQL() if sgiql is None else as_instance(TestTimeSGIQL, sgiql),
+            iql=as_instance(TestTimeIQL, agent.config)
+            if isinstance(getattr(agent, "config", None), IQLConfig)
+            else TestTimeIQL(),
         )
         loaded.update(agent=agent, saved=saved)
         return loaded["default"]
@@ -123,6 +133,7 @@ def parse_eval(argv: list[str] | None = None):
 def _show(command: EvalCommand) -> dict:
     shown = asdict(command)
     shown["sgiql"] = {key: shown["sgiql"][key] for key in TEST_TIME_SGIQL}
+    shown["iql"] = {key: shown["iql"][key] for key in TEST_TIME_IQL}
     return shown
 
 
@@ -133,8 +144,15 @@ def run(command: EvalCommand, agent, saved: dict, defaults: EvalCommand) -> tupl
         for key in TEST_TIME_SGIQL
         if getattr(command.sgiql, key) != getattr(defaults.sgiql, key)
     }
+    changed.update(
+        {
+            f"iql.{key}": getattr(command.iql, key)
+            for key in TEST_TIME_IQL
+            if getattr(command.iql, key) != getattr(defaults.iql, key)
+        }
+    )
     config = command.eval
-    apply_overrides(agent, config, changed)  # the sgiql keys the flags changed, checked
+    apply_overrides(agent, config, changed)  # the sgiql / iql keys the flags changed, checked
     if saved.get("encoder") and (command.sweep or command.factoredness is not None):
         raise ConfigError(
             "--sweep and --factoredness work on state checkpoints only; this agent was trained on "
@@ -146,6 +164,8 @@ def run(command: EvalCommand, agent, saved: dict, defaults: EvalCommand) -> tupl
     report = {"env_id": env_id, "eval": asdict(config)}
     if hasattr(agent, "sgiql"):
         report["sgiql"] = asdict(agent.sgiql)
+    elif hasattr(agent, "goal_actor"):
+        report["iql"] = {key: getattr(agent.config, key) for key in TEST_TIME_IQL}
     with torch.no_grad():
         if command.factoredness is not None:
             from hecrl_agents.generalisation import factoredness

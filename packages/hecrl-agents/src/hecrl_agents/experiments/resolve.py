@@ -39,6 +39,10 @@ VARIANTS = ("ours", "max-value", "random-sample", "ec-iql")  # hecrl_agents.eval
 # precision, like compiling, is the machine's choice (hecrl_agents.precision) and changes only rounding
 MACHINE_KEYS = ("dataset", "out", "device", "compile", "log_every")
 PRECISION_KEYS = ("iql", "ecd")  # sections whose ``precision`` is left out too
+# The subgoal budgets (num_subgoals) follow the episode limit when left None, since 2026-12-16; they
+# were 32. Only HIQL reads iql.num_subgoals and only EC-SGIQL sgiql.num_subgoals, so for every other
+# agent None is hashed as 32: their results, unchanged by it, stay current.
+UNREAD_SUBGOAL_BUDGETS = {"iql": "hiql", "sgiql": "ec-sgiql"}
 
 
 @dataclass
@@ -168,6 +172,9 @@ def fingerprint(experiment: Experiment, run: Run) -> str:
     config = {k: v for k, v in to_dict(run.config).items() if k not in MACHINE_KEYS}
     for section in PRECISION_KEYS:
         config[section] = {k: v for k, v in config[section].items() if k != "precision"}
+    for section, agent in UNREAD_SUBGOAL_BUDGETS.items():
+        if run.config.agent != agent and config[section]["num_subgoals"] is None:
+            config[section]["num_subgoals"] = 32  # hashed as before the budget followed the episode limit
     methods = {m: dataclasses.asdict(experiment.methods[m]) for m in [run.method, *run.derived]}
     for method in methods.values():
         method.pop("label")
