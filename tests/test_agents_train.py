@@ -1,6 +1,8 @@
 """hecrl-train / hecrl-eval: configs and their errors, exact resume, evaluation, SB3 compatibility."""
 
 import json
+import os
+import signal
 import subprocess
 import sys
 
@@ -131,6 +133,46 @@ def test_resume_equals_uninterrupted(dataset, tmp_path, agent):
     assert set(metrics["mean"]) >= {"success", "success_fraction", "return", "interaction_rate"}
     assert (run / "eval" / "step_6" / "episode_000.mp4").stat().st_size > 1000
     assert list((run / "tensorboard").iterdir())
+
+
+def test_a_sigterm_saves_the_update_it_stopped_after_and_the_run_resumes_exactly(dataset, tmp_path):
+    straight = train(dataset, tmp_path / "a", 6)
+    config = build_config(
+        overrides=[f"dataset={dataset.root}", f"out={tmp_path / 'b'}", "steps=6", "eval_every=6", *TINY]
+    )
+    stopped = Trainer(config)
+    update = stopped.agent.update
+
+    def update_then_get_a_sigterm(batch):
+        result = update(batch)
+        if stopped.step == 3:  # the 4th update: the signal arrives while it runs
+            os.kill(os.getpid(), signal.SIGTERM)
+        return result
+
+    stopped.agent.update = update_then_get_a_sigterm
+    with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+        stopped.run()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone after the run
+    assert torch.load(tmp_path / "b" / "checkpoints" / "latest.pt", weights_only=False)["step"] == 4
+    resumed = train(dataset, tmp_path / "b", 6)
+    for p, q in zip(straight.agent.parameters(), resumed.agent.parameters(), strict=True):
+        assert torch.equal(p, q)
+    assert [h["step"] for h in resumed.history] == [6]
+
+
+def test_a_run_stopped_while_evaluating_evaluates_first_when_resumed(dataset, tmp_path, monkeypatch):
+    import hecrl_agents.train as train_module
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:
+        patch.setattr(train_module, "evaluate", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            train(dataset, tmp_path / "e", 3)
+    assert torch.load(tmp_path / "e" / "checkpoints" / "latest.pt", weights_only=False)["step"] == 3
+    resumed = train(dataset, tmp_path / "e", 3)
+    assert [h["step"] for h in resumed.history] == [3]
 
 
 def test_checkpoint_loads_with_identical_actions(dataset, tmp_path):

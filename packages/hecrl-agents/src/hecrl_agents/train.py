@@ -10,7 +10,10 @@ run draws the same batches and makes the same updates as an uninterrupted one.
 from __future__ import annotations
 
 import json
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -266,35 +269,85 @@ class Trainer:
             dynamic_ncols=True,
         )
         started, start_step = time.perf_counter(), self.step
-        while self.step < cfg.steps:
-            metrics = self.agent.update(self.sampler.sample())
-            self.step += 1
-            bar.update(1)
-            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-                for key, value in metrics.items():
-                    writer.add_scalar(f"train/{key}", value, self.step)
-                rate = (self.step - start_step) / (time.perf_counter() - started)
-                writer.add_scalar("train/updates_per_second", rate, self.step)
-                shown = [k for k in POSTFIX if k in metrics]
-                bar.set_postfix({k.split("/")[0]: f"{metrics[k]:.3f}" for k in shown})
-            if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
-                if not self.can_act:  # a diffuser-only run: nothing to roll out yet
-                    self.save("latest")
-                    continue
-                result = self.evaluate()
-                for key, value in result.items():
-                    writer.add_scalar(f"eval/{key}", value, self.step)
-                bar.write(
-                    f"step {self.step}: success {result['success']:.2f}, "
-                    f"success fraction {result['success_fraction']:.2f}"
-                )
-                if result["success"] > self.best_success:
-                    self.best_success = result["success"]
-                    self.save("best")
-                self.save("latest")
-        bar.close()
-        writer.close()
+        try:
+            with self.stop_signals():
+                if resumed and self.evaluation_missing():  # stopped during the evaluation at this step
+                    self.evaluate_and_checkpoint(writer, bar)
+                while self.step < cfg.steps:
+                    self._in_update = True
+                    metrics = self.agent.update(self.sampler.sample())
+                    self.step += 1
+                    self._in_update = False
+                    if self._stop_signal is not None:
+                        raise KeyboardInterrupt(signal.Signals(self._stop_signal).name)
+                    bar.update(1)
+                    if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                        for key, value in metrics.items():
+                            writer.add_scalar(f"train/{key}", value, self.step)
+                        rate = (self.step - start_step) / (time.perf_counter() - started)
+                        writer.add_scalar("train/updates_per_second", rate, self.step)
+                        shown = [k for k in POSTFIX if k in metrics]
+                        bar.set_postfix({k.split("/")[0]: f"{metrics[k]:.3f}" for k in shown})
+                    if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
+                        self.evaluate_and_checkpoint(writer, bar)
+        except KeyboardInterrupt:
+            self.save("latest")  # nothing lost: the same command resumes from this update
+            bar.write(
+                f"stopped at update {self.step}: saved {self.checkpoint_path('latest')}; "
+                "the same command resumes from there"
+            )
+            raise
+        finally:
+            bar.close()
+            writer.close()
         return self.history[-1] if self.history else {}
+
+    def evaluate_and_checkpoint(self, writer, bar) -> None:
+        """The evaluation at this step (when the agent can act), then the checkpoints."""
+        if not self.can_act:  # a diffuser-only run: nothing to roll out yet
+            self.save("latest")
+            return
+        result = self.evaluate()
+        for key, value in result.items():
+            writer.add_scalar(f"eval/{key}", value, self.step)
+        success, fraction = result["success"], result["success_fraction"]
+        bar.write(f"step {self.step}: success {success:.2f}, success fraction {fraction:.2f}")
+        if result["success"] > self.best_success:
+            self.best_success = result["success"]
+            self.save("best")
+        self.save("latest")
+
+    def evaluation_missing(self) -> bool:
+        """Whether this step is an evaluation point with no result yet (a run stopped while evaluating)."""
+        cfg = self.config
+        due = self.step > 0 and (self.step % cfg.eval_every == 0 or self.step == cfg.steps)
+        return due and self.can_act and not any(h.get("step") == self.step for h in self.history)
+
+    @contextmanager
+    def stop_signals(self):
+        """SIGTERM (a cluster's time limit, a kill) and SIGINT (Ctrl-C) stop the run after the update in
+        progress, so that the checkpoint saved then resumes exactly; during an evaluation they stop it at
+        once (it is redone on resume). A SIGINT the process was started ignoring (a background job) stays
+        ignored. Only the main thread can take signals; elsewhere nothing changes."""
+        self._stop_signal, self._in_update = None, False
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def stop(signum, frame):
+            self._stop_signal = signum
+            if not self._in_update:
+                raise KeyboardInterrupt(signal.Signals(signum).name)
+
+        wanted = [signal.SIGTERM]
+        if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+            wanted.append(signal.SIGINT)
+        before = {signum: signal.signal(signum, stop) for signum in wanted}
+        try:
+            yield
+        finally:
+            for signum, handler in before.items():
+                signal.signal(signum, handler)
 
     @property
     def can_act(self) -> bool:
