@@ -370,3 +370,25 @@ def test_default_jobs_use_every_core_as_one_thread_jobs(tmp_path):
     assert jobs_and_threads(config, cores=8, runs=3) == (3, 2)
     assert jobs_and_threads(SweepConfig(experiment="x", jobs=1), cores=2, runs=6) == (1, 2)
     assert jobs_and_threads(SweepConfig(experiment="x", threads=2), cores=2, runs=6) == (1, 2)
+
+
+def test_the_curve_plot_draws_each_seed_to_its_own_last_evaluation(tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot
+
+    from hecrl_agents.experiments import plots
+
+    drawn = []  # the x values of every line, read as the figure is closed
+    close = pyplot.close
+    monkeypatch.setattr(
+        pyplot,
+        "close",
+        lambda fig: drawn.extend(list(line.get_xdata()) for line in fig.axes[0].lines) or close(fig),
+    )
+    seeds = [{2500: 10.0, 5000: 20.0, 7500: 60.0}, {2500: 10.0, 5000: 30.0}]
+    path = plots.curve_plot({"GCIQL": seeds}, tmp_path / "curve.png", "success (%)", "t")
+    assert path.stat().st_size > 1000
+    assert [2500, 5000, 7500] in drawn and [2500, 5000] in drawn  # the seeds, each to its end
+    assert drawn[-1] == [2500, 5000]  # the mean: only where both seeds have a number

@@ -247,7 +247,8 @@ def _curve_section(summary: ExperimentSummary, assets: Path, link, threshold: fl
     return (
         "## Learning curves\n\n"
         f"![{name} against updates]({link(figure)})\n\n"
-        "Mean over seeds, band ± 1 std, thin lines: single seeds. "
+        "Mean over seeds, band ± 1 std (where every seed has an evaluation), "
+        "thin lines: single seeds, each to its last evaluation. "
         f"As CSV: [curve.csv]({assets.name}/curve.csv)\n\n"
         + md_table(["updates", *series], rows)
         + f"\nUpdates until the mean over seeds first reaches {threshold:.0%} "

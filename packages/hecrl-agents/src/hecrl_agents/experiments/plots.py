@@ -1,7 +1,7 @@
 """The report's figures (matplotlib, written as PNG without a display).
 
-- ``curve_plot``: success against updates per method, the mean over seeds with a ± 1 std band and
-  each seed as a thin line;
+- ``curve_plot``: success against updates per method, the mean over seeds with a ± 1 std band over the
+  updates every seed reached, and each seed as a thin line to its own last evaluation;
 - ``generalisation_plot``: success against the object count, ± 1 std, the paper's means dashed;
 - ``factoredness_plot``: the share of subgoals that modify 0, 1, 2, ... cubes, per method;
 - ``training_plot``: the logged training scalars (losses, values), one panel each.
@@ -44,8 +44,9 @@ def curve_plot(series: dict[str, list[dict[int, float]]], path: Path, ylabel: st
             continue
         matrix = np.array([[c[s] for s in steps] for c in curves])
         mean, std = matrix.mean(axis=0), matrix.std(axis=0)
-        for row in matrix:
-            ax.plot(steps, row, color=color, alpha=0.25, linewidth=0.8)
+        for curve in curves:  # each seed to its own last evaluation, beyond the steps all seeds share
+            own = sorted(curve)
+            ax.plot(own, [curve[s] for s in own], color=color, alpha=0.35, linewidth=0.8)
         ax.plot(steps, mean, color=color, marker="o", markersize=3, label=f"{label} ({len(curves)} seeds)")
         if len(curves) > 1:
             ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
