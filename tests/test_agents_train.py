@@ -135,6 +135,12 @@ def test_resume_equals_uninterrupted(dataset, tmp_path, agent):
     assert list((run / "tensorboard").iterdir())
 
 
+def test_videos_at_last_records_only_the_final_evaluation(dataset, tmp_path):
+    train(dataset, tmp_path / "v", 4, extra=["eval_every=2", "videos_at=last"])
+    assert not list((tmp_path / "v" / "eval" / "step_2").glob("*.mp4"))
+    assert (tmp_path / "v" / "eval" / "step_4" / "episode_000.mp4").stat().st_size > 1000
+
+
 def test_a_sigterm_saves_the_update_it_stopped_after_and_the_run_resumes_exactly(dataset, tmp_path):
     straight = train(dataset, tmp_path / "a", 6)
     config = build_config(

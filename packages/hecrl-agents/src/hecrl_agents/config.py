@@ -98,6 +98,9 @@ class TrainConfig:
     """TensorBoard scalars every this many updates."""
     eval_every: int = 50_000
     """Evaluate (and save latest/best checkpoints) every this many updates, and at the end."""
+    videos_at: Literal["every", "last"] = "every"
+    """Which evaluations record the eval.videos episodes: every one, or only the last (at ``steps``). A
+    384 px video episode of 500 steps costs about as much as ten episodes without one on a CPU."""
     probes: bool = True
     """At each evaluation also the offline probes of hecrl_agents.diagnostics on the dataset's validation
     episodes (does V rank states by their steps to the goal? the actor's BC error, Q's action gradient):

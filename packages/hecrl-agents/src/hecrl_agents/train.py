@@ -9,6 +9,7 @@ run draws the same batches and makes the same updates as an uninterrupted one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import threading
@@ -209,7 +210,17 @@ class Trainer:
             return False
         checkpoint = torch.load(path, map_location=self.device, weights_only=False)
         # may change on resume (data: where the arrays live; the batches are the same)
-        free = ("steps", "eval", "device", "eval_every", "log_every", "compile", "data", "probes")
+        free = (
+            "steps",
+            "eval",
+            "device",
+            "eval_every",
+            "videos_at",
+            "log_every",
+            "compile",
+            "data",
+            "probes",
+        )
         saved = _training_settings(checkpoint["config"], free)
         current = _training_settings(to_dict(self.config), free)
         if saved != current:
@@ -227,6 +238,8 @@ class Trainer:
     # ----- the loop -----
     def evaluate(self) -> dict:
         cfg = self.config.eval
+        if self.config.videos_at == "last" and self.step != self.config.steps:
+            cfg = dataclasses.replace(cfg, videos=0)
         env_id = cfg.env_id or self.dataset.env_id
         metrics = evaluate(
             self.agent,

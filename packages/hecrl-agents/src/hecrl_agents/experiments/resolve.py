@@ -37,7 +37,7 @@ SUBGOAL_AGENTS = ("hiql", "ec-sgiql")  # agents whose first subgoal the factored
 VARIANTS = ("ours", "max-value", "random-sample", "ec-iql")  # hecrl_agents.evaluate.VARIANTS
 # TrainConfig keys that do not change what a run computes (left out of its fingerprint); the matmul
 # precision, like compiling, is the machine's choice (hecrl_agents.precision) and changes only rounding
-MACHINE_KEYS = ("dataset", "out", "device", "compile", "log_every")
+MACHINE_KEYS = ("dataset", "out", "device", "compile", "log_every", "videos_at")  # videos_at: no metric
 PRECISION_KEYS = ("iql", "ecd")  # sections whose ``precision`` is left out too
 # The subgoal budgets (num_subgoals) follow the episode limit when left None, since 2026-12-16; they
 # were 32. Only HIQL reads iql.num_subgoals and only EC-SGIQL sgiql.num_subgoals, so for every other
