@@ -27,6 +27,7 @@ from tqdm import tqdm
 from hecrl_agents.acting import num_subgoals, subgoal_budget
 from hecrl_agents.config import ConfigError, EvalConfig, set_key
 from hecrl_agents.episodes import EpisodeVector, cpu_count, env_creator
+from hecrl_agents.iql import TEST_TIME_IQL
 from hecrl_data.eval_envs import EpisodePlan
 
 ID_KEYS = ("episode", "seed", "task_id")  # per-episode entries that are not averaged
@@ -294,15 +295,13 @@ VARIANTS = {  # EC-SGIQL test-time ablations (../shared/spec/agents.md 5.2)
 }
 
 
-HIQL_TEST_TIME = ("iql.subgoal_steps", "iql.num_subgoals")
-
-
 def apply_overrides(agent, config: EvalConfig, overrides: dict) -> None:
     """EvalConfig keys, ``sgiql.*`` test-time keys of an EC-SGIQL agent (e.g. sgiql.num_samples=64) and
     HIQL's subgoal schedule (iql.subgoal_steps, iql.num_subgoals)."""
     for key, value in overrides.items():
-        if key in HIQL_TEST_TIME:
-            if not hasattr(agent, "goal_actor") or hasattr(agent, "sgiql"):
+        if key.startswith("iql.") and key.removeprefix("iql.") in TEST_TIME_IQL:
+            schedule = subgoal_schedule(agent)[0]
+            if schedule is None or schedule is not getattr(agent, "config", None):
                 raise ConfigError(f"{key}: only a HIQL checkpoint has this subgoal schedule")
             set_key(agent.config, key.removeprefix("iql."), value)
         elif key.startswith("sgiql."):

@@ -69,6 +69,10 @@ class IQLConfig:
     evaluation env's episode limit (hecrl_agents.acting.subgoal_budget: 16 for 500 steps, 32 for 1000)."""
 
 
+# HIQL's test-time subgoal schedule: hecrl-eval's --iql.* flags, free to change when a run resumes.
+TEST_TIME_IQL = ("subgoal_steps", "num_subgoals")
+
+
 def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float) -> torch.Tensor:
     """Backward, clip and step; returns the gradient norm as a tensor (no host sync: read it later)."""
     optimizer.zero_grad(set_to_none=True)

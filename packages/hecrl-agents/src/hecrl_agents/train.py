@@ -33,7 +33,7 @@ from hecrl_agents.diagnostics import probe, probe_pairs
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL
 from hecrl_agents.ec_diffuser import ECDiffuser, window_limits
 from hecrl_agents.evaluate import evaluate
-from hecrl_agents.iql import GCIQL, HIQL
+from hecrl_agents.iql import GCIQL, HIQL, TEST_TIME_IQL
 from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_data.dataset import Dataset
 from hecrl_data.sampler import GoalConditionedSampler, SamplerConfig
@@ -138,10 +138,6 @@ TEST_TIME_SGIQL = (
     "strict_ties",
     "sample_seed",
 )
-
-
-# HIQL settings that only shape its test-time subgoal schedule: free to change when a run resumes.
-TEST_TIME_IQL = ("subgoal_steps", "num_subgoals")
 
 
 def _training_settings(config: dict, free: tuple[str, ...]) -> dict:

@@ -22,15 +22,14 @@ import torch
 from hecrl_agents.cli.common import fail
 from hecrl_agents.config import ConfigError, EvalConfig, config_from_dict
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL, SGIQLConfig, combine
-from hecrl_agents.evaluate import HIQL_TEST_TIME, VARIANTS, apply_overrides, evaluate
-from hecrl_agents.iql import IQLConfig
+from hecrl_agents.evaluate import VARIANTS, apply_overrides, evaluate
+from hecrl_agents.iql import TEST_TIME_IQL, IQLConfig
 from hecrl_agents.malloc import tune_malloc
 from hecrl_agents.train import TEST_TIME_SGIQL, load_agent
 from hecrl_data.cli.command import as_instance, only_keys, parse
 
 Variant = Literal["ours", "max-value", "random-sample", "ec-iql"]
 TestTimeSGIQL = only_keys(SGIQLConfig, TEST_TIME_SGIQL)
-TEST_TIME_IQL = tuple(key.removeprefix("iql.") for key in HIQL_TEST_TIME)
 TestTimeIQL = only_keys(IQLConfig, TEST_TIME_IQL)
 
 
