@@ -23,10 +23,11 @@ from torch.utils._pytree import tree_map
 
 COMPILE_CHOICES = ("auto", "on", "off")
 LEGACY = {"true": "on", "false": "off"}  # configs saved when ``compile`` was a bool
-# "auto" compiles runs of at least this many updates: about 3x the largest break-even that
-# benchmarks/bench_compile.py measured on the 2-core CPU (docs/benchmarks.md), so that a cold compile
-# cache and a busy machine still pay off; shorter runs (smoke runs, tests) stay eager.
-AUTO_MIN_UPDATES = 20_000
+# "auto" compiles runs of at least this many (remaining) updates: about 5x EC-IQL's break-even with a
+# cold compile cache that benchmarks/bench_compile.py measured on the 2-core CPU (2,106 updates,
+# docs/benchmarks.md), so that a busy machine still pays it back; shorter runs (smoke runs, tests)
+# stay eager. It was 20,000, which left a ladder run resumed at 2,500 of 20,000 eager.
+AUTO_MIN_UPDATES = 10_000
 # ... and only the agents whose compiled update measured faster (bench_ec_agents.py: the EIT agents'
 # elementwise chains fuse); the flat MLP agents' updates are matmul-bound and compiled no faster
 # (bench_agents.py), and EC-Diffuser's compiled update is unmeasured.
