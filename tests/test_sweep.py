@@ -392,3 +392,41 @@ def test_the_curve_plot_draws_each_seed_to_its_own_last_evaluation(tmp_path, mon
     assert path.stat().st_size > 1000
     assert [2500, 5000, 7500] in drawn and [2500, 5000] in drawn  # the seeds, each to its end
     assert drawn[-1] == [2500, 5000]  # the mean: only where both seeds have a number
+
+
+def test_a_job_stopped_by_a_signal_is_reported_as_stopped_not_failed(tmp_path, monkeypatch, capsys):
+    """SIGTERM of a sweep job (its trainer saved the update) ends the job process with STOPPED_EXIT and
+    one line, and the launcher reports it as stopped (resumable), not as a failure with a traceback."""
+    import subprocess
+    import sys
+
+    from hecrl_agents.experiments import jobs, launchers
+
+    spec = JobSpec("run", "x.toml", 1, "runs", "data", "results", method="gciql", seed=0)
+    spec_path = tmp_path / "gciql-seed_0.json"
+    spec_path.write_text(spec.to_json())
+
+    def stopped(_spec):
+        raise KeyboardInterrupt("SIGTERM")
+
+    monkeypatch.setattr(jobs, "run_job", stopped)
+    with pytest.raises(SystemExit) as exit_info:
+        jobs.run_job_file(str(spec_path))
+    assert exit_info.value.code == jobs.STOPPED_EXIT
+    assert "job stopped (SIGTERM)" in capsys.readouterr().out
+    assert not spec_path.with_suffix(".outcome.json").exists()
+
+    class ExitingLauncher(launchers.LocalLauncher):
+        def _start(self, spec):
+            log = tmp_path / f"{spec.name}.log"
+            code = f"raise SystemExit({jobs.STOPPED_EXIT})"
+            return (
+                subprocess.Popen([sys.executable, "-c", code]),
+                tmp_path / f"{spec.name}.json",
+                log.open("a"),
+            )
+
+    [outcome] = ExitingLauncher(1, tmp_path).run([spec])
+    assert outcome.stopped and not outcome.ok
+    assert "the same sweep resumes it" in outcome.error
+    assert "STOPPED" in capsys.readouterr().out

@@ -34,7 +34,10 @@ def main(argv: list[str] | None = None) -> None:
         fail(error)
     if outcome.failed:
         for failure in outcome.failed:
-            print(f"error: job {failure.job} failed: {failure.error}", file=sys.stderr)
+            if failure.stopped:
+                print(f"stopped: job {failure.job}: {failure.error}", file=sys.stderr)
+            else:
+                print(f"error: job {failure.job} failed: {failure.error}", file=sys.stderr)
         sys.exit(1)
 
 

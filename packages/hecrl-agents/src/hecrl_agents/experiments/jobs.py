@@ -100,10 +100,19 @@ def run_job(spec: JobSpec) -> dict:
     return {"job": spec.name, "results": [str(p) for p in written], "seconds": time.perf_counter() - started}
 
 
+STOPPED_EXIT = 75  # a job stopped by a signal after saving its checkpoint (EX_TEMPFAIL: run it again)
+
+
 def run_job_file(path: str) -> None:
-    """Entry of a local job process: read the spec, run it, write ``<spec>.outcome.json``."""
+    """Entry of a local job process: read the spec, run it, write ``<spec>.outcome.json``. A job
+    stopped by SIGTERM or Ctrl-C (its trainer saved the current update) exits with ``STOPPED_EXIT``
+    and one line, not a traceback: the launcher reports it as stopped, not failed."""
     spec_path = Path(path)
-    outcome = run_job(JobSpec.from_json(spec_path.read_text()))
+    try:
+        outcome = run_job(JobSpec.from_json(spec_path.read_text()))
+    except KeyboardInterrupt as stop:
+        print(f"job stopped ({stop or 'interrupted'}); the same sweep resumes it", flush=True)
+        raise SystemExit(STOPPED_EXIT) from None
     spec_path.with_suffix(".outcome.json").write_text(json.dumps(outcome, indent=2))
 
 

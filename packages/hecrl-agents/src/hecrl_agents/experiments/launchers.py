@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hecrl_agents.experiments.jobs import JobSpec, run_job, thread_environment
+from hecrl_agents.experiments.jobs import STOPPED_EXIT, JobSpec, run_job, thread_environment
 
 LAUNCHERS = ("local", "slurm", "ray")
 
@@ -62,6 +62,8 @@ class Outcome:
     detail: dict = field(default_factory=dict)
     error: str = ""
     log: str = ""
+    stopped: bool = False
+    """Stopped by a signal with its checkpoint saved (not failed: the same sweep resumes it)."""
 
 
 def say(message: str) -> None:
@@ -117,6 +119,12 @@ class LocalLauncher:
                             specs[index].name, True, json.loads(result.read_text()), log=log
                         )
                         say(f"finished {specs[index].name} in {minutes:.1f} min")
+                    elif process.returncode == STOPPED_EXIT:
+                        error = f"stopped by a signal after {minutes:.1f} min; the same sweep resumes it"
+                        outcomes[index] = Outcome(
+                            specs[index].name, False, error=error, log=log, stopped=True
+                        )
+                        say(f"STOPPED {specs[index].name} ({log}): {error}")
                     else:
                         error = f"exit code {process.returncode}; the end of {log}:\n{_tail(log)}"
                         outcomes[index] = Outcome(specs[index].name, False, error=error, log=log)
