@@ -190,7 +190,8 @@ def run_episodes(vector: EpisodeVector, policy: VectorPolicy, episodes: int) -> 
                     **at_reset,
                     **policy.episode_stats(worker),
                 }
-            bar.update(len(finished))
+            if finished:  # not every step: a bar in a log file would write a line per 0.1 s
+                bar.update(len(finished))
             following = {w: e for w in finished if (e := next(pending, None)) is not None}
             if following:
                 obs = start_episodes(vector, policy, following, starts)
