@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from report import append_section, machine_info  # benchmarks/report.py
+from torch.utils.flop_counter import FlopCounterMode
 
 from hecrl_agents.config import EvalConfig
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL, SGIQLConfig
@@ -106,17 +107,42 @@ def episodes_per_second(case, episodes: int, num_envs: int, threads: int) -> flo
     return episodes / (time.perf_counter() - started)
 
 
-def selection_ms(rows: int, reps: int, threads: int) -> float:
-    """Milliseconds of one Algorithm 1 call (N = 256) for ``rows`` rows."""
-    torch.set_num_threads(threads)
+def selection_agent(rows: int):
     agent = ECSGIQL((4, 13), 5, normalizer(13), sgiql=SGIQLConfig(num_samples=256))
     s = agent.prepare(np.random.default_rng(0).normal(size=(rows, 4, 13)).astype(np.float32))
     agent.reset_episode(np.arange(rows))
+    return agent, s
+
+
+def selection_ms(rows: int, reps: int, threads: int) -> float:
+    """Milliseconds of one Algorithm 1 call (N = 256) for ``rows`` rows."""
+    torch.set_num_threads(threads)
+    agent, s = selection_agent(rows)
     agent.propose_subgoals(s, s, np.arange(rows))  # warm-up
     started = time.perf_counter()
     for _ in range(reps):
         agent.propose_subgoals(s, s, np.arange(rows))
     return (time.perf_counter() - started) / reps * 1e3
+
+
+def selection_flops(rows: int) -> int:
+    """Matmul and attention FLOPs of one Algorithm 1 call for ``rows`` rows (torch's FLOP counter): the
+    work grows with rows x N, so batching rows can only save per-call overhead."""
+    agent, s = selection_agent(rows)
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        agent.propose_subgoals(s, s, np.arange(rows))
+    return counter.get_total_flops()
+
+
+def matmul_rate(n: int = 2048, reps: int = 10) -> float:
+    """float32 FLOP/s of an n x n matmul at the current thread count: the machine's dense limit."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    started = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n**3 * reps / (time.perf_counter() - started)
 
 
 def main() -> None:
@@ -154,6 +180,11 @@ def main() -> None:
     selection = {
         (r, t): selection_ms(r, 2 if args.quick else 5, t) for t in thread_counts for r in (1, 4, 16)
     }
+    work = {r: selection_flops(r) for r in (1, 4, 16)}
+    limit = {}
+    for t in thread_counts:
+        torch.set_num_threads(t)
+        limit[t] = matmul_rate()
 
     lines = [
         "| case | steps per episode | num_envs | policy threads | episodes/s | vs sequential | target "
@@ -176,17 +207,20 @@ def main() -> None:
     lines += [
         "",
         "| subgoal selection (N = 256) | torch threads | ms per call | ms per row | per row vs R = 1 "
-        "| ms per env-step (/ 25) | target | status |",
-        "|---|---|---|---|---|---|---|---|",
+        "| ms per env-step (/ 25) | GFLOP per row | ms per row at the matmul limit | / limit | target "
+        "| status |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (rows, threads), ms in selection.items():
         ratio = ms / rows / selection[(1, threads)]
         target, status = "", ""
         if rows == 4:
             target, status = f"<= {SELECTION_TARGET}x", "PASS" if ratio <= SELECTION_TARGET else "MISS"
+        gflop = work[rows] / rows / 1e9
+        floor = work[rows] / rows / limit[threads] * 1e3
         lines.append(
             f"| R = {rows} | {threads} | {ms:.1f} | {ms / rows:.1f} | {ratio:.2f}x | {ms / rows / 25:.2f} "
-            f"| {target} | {status} |"
+            f"| {gflop:.1f} | {floor:.0f} | {ms / rows / floor:.1f}x | {target} | {status} |"
         )
     text = "\n".join(lines)
     print(text)
@@ -200,7 +234,11 @@ def main() -> None:
             "result",
             "env workers single-threaded (OMP/MKL/OpenBLAS/llvmpipe = 1); vs sequential: against the faster "
             "num_envs = 1 run; videos off",
-            "selection: one Algorithm 1 call for R rows (N candidates each), mean of 5 calls",
+            "selection: one Algorithm 1 call for R rows (N candidates each), mean of 5 calls; its matmul "
+            "and attention FLOPs counted by torch.utils.flop_counter; the matmul limit: a 2048^2 float32 "
+            "matmul measured in this run, per thread count ("
+            + ", ".join(f"{t} threads {r / 1e9:.0f} GFLOP/s" for t, r in limit.items())
+            + ")",
             f"malloc tuned (hecrl_agents.malloc): {tuned}; "
             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')}",
         )

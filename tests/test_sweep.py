@@ -430,3 +430,36 @@ def test_a_job_stopped_by_a_signal_is_reported_as_stopped_not_failed(tmp_path, m
     assert outcome.stopped and not outcome.ok
     assert "the same sweep resumes it" in outcome.error
     assert "STOPPED" in capsys.readouterr().out
+
+
+def test_a_curve_variant_is_evaluated_at_every_evaluation_of_its_run(tmp_path, shared_data):
+    """`curve = true`: EC-IQL as the paper makes it (EC-SGIQL's checkpoints with the subgoals off), one
+    evaluation beside each of the trained run's, on its update axis; the run's own evaluations keep
+    their subgoals (the settings are restored), and no final-checkpoint evaluation is added."""
+    extra = f"""
+[methods.ec-sgiql]
+label = "EC-SGIQL"
+preset = "smoke/ec-sgiql"
+overrides = {EC_SMALL}
+
+[methods.ec-iql]
+label = "EC-IQL (EC-SGIQL without subgoals)"
+from = "ec-sgiql"
+variant = "ec-iql"
+curve = true
+"""
+    path = tiny(tmp_path, updates=20, extra=extra)
+    written = run_job(job(tmp_path, path, shared_data, method="ec-sgiql"))["results"]
+    assert [p.split("/")[-2] for p in written] == ["ec-sgiql", "ec-iql"]
+    sgiql = json.loads((tmp_path / "results/tiny/ec-sgiql/seed_0.json").read_text())
+    iql = json.loads((tmp_path / "results/tiny/ec-iql/seed_0.json").read_text())
+    assert [e["step"] for e in sgiql["evaluations"]] == [e["step"] for e in iql["evaluations"]] == [10, 20]
+    assert iql["done"] and iql["variant"] == "ec-iql" and iql["fingerprint"] == sgiql["fingerprint"]
+    assert all("variants" not in e for e in sgiql["evaluations"])
+    for evaluation in sgiql["evaluations"]:  # subgoals generated in every evaluation of the run itself
+        assert evaluation["num_subgoals"] > 0 and "subgoal_fallback_rate" in evaluation
+    for evaluation in iql["evaluations"]:  # none in the variant's
+        assert "subgoal_fallback_rate" not in evaluation
+    assert not (tmp_path / "runs/tiny/ec-sgiql/seed_0/extras/ec-iql/final.json").exists()
+    curve = read_csv(tmp_path / "results/tiny/ec-iql/seed_0.csv")
+    assert [int(r["step"]) for r in curve] == [10, 20]

@@ -233,22 +233,20 @@ class Trainer:
 
     # ----- the loop -----
     def evaluate(self) -> dict:
-        cfg = self.config.eval
-        if self.config.videos_at == "last" and self.step != self.config.steps:
-            cfg = dataclasses.replace(cfg, videos=0)
-        env_id = cfg.env_id or self.dataset.env_id
-        metrics = evaluate(
-            self.agent,
-            env_id,
-            self.dataset.env_kwargs,
-            cfg,
-            self.out / "eval" / f"step_{self.step}",
-            encoder=self.dataset.metadata.get("encoder"),
-        )
+        metrics = self.run_evaluation(self.out / "eval" / f"step_{self.step}")
         metrics.update(self.probe())
         metrics["step"] = self.step
         self.history.append(metrics)
         return metrics
+
+    def run_evaluation(self, folder: Path) -> dict:
+        """One evaluation of the agent as it is now under the run's protocol; videos go to ``folder``."""
+        cfg = self.config.eval
+        if self.config.videos_at == "last" and self.step != self.config.steps:
+            cfg = dataclasses.replace(cfg, videos=0)
+        env_id = cfg.env_id or self.dataset.env_id
+        encoder = self.dataset.metadata.get("encoder")
+        return evaluate(self.agent, env_id, self.dataset.env_kwargs, cfg, folder, encoder=encoder)
 
     def probe(self) -> dict:
         """``probe_*`` numbers of ``hecrl_agents.diagnostics`` on validation pairs (``probes``; empty for
@@ -318,7 +316,12 @@ class Trainer:
             return
         result = self.evaluate()
         for key, value in result.items():
-            writer.add_scalar(f"eval/{key}", value, self.step)
+            if isinstance(value, dict):  # test-time variants evaluated beside it (an experiment's curve)
+                for name, metrics in value.items():
+                    for k, v in metrics.items():
+                        writer.add_scalar(f"eval_{name}/{k}", v, self.step)
+            else:
+                writer.add_scalar(f"eval/{key}", value, self.step)
         success, fraction = result["success"], result["success_fraction"]
         bar.write(f"step {self.step}: success {success:.2f}, success fraction {fraction:.2f}")
         if result["success"] > self.best_success:

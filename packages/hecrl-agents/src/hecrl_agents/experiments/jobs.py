@@ -117,10 +117,14 @@ def run_job_file(path: str) -> None:
 
 
 # ----- training -----
-def _timed_trainer(config, on_evaluation=None):
+def _timed_trainer(config, on_evaluation=None, variants: dict | None = None):
     """A Trainer whose evaluations record the run's cumulative wall time and their own duration, then
-    call ``on_evaluation(history)`` (the sweep writes the run's result so far)."""
+    call ``on_evaluation(history)`` (the sweep writes the run's result so far). ``variants`` {method:
+    sgiql settings}: test-time variants evaluated after each of its evaluations, under
+    ``history[i]["variants"][method]`` (methods with ``curve = true``)."""
     from hecrl_agents.train import Trainer
+
+    variants = variants or {}
 
     class TimedTrainer(Trainer):
         def run(self) -> dict:
@@ -134,6 +138,8 @@ def _timed_trainer(config, on_evaluation=None):
                 self._eval_total = self._prior[1]
             started = time.perf_counter()
             metrics = super().evaluate()  # the dict also appended to self.history (saved in checkpoints)
+            for name, settings in variants.items():
+                metrics.setdefault("variants", {})[name] = self.evaluate_variant(name, settings)
             metrics["eval_seconds"] = time.perf_counter() - started
             self._eval_total += metrics["eval_seconds"]
             metrics["eval_seconds_total"] = self._eval_total
@@ -142,7 +148,28 @@ def _timed_trainer(config, on_evaluation=None):
                 on_evaluation(self.history)
             return metrics
 
+        def evaluate_variant(self, name: str, settings: dict) -> dict:
+            """The same protocol with the variant's test-time settings; the agent is restored after."""
+            before = {key: getattr(self.agent.sgiql, key) for key in settings}
+            started = time.perf_counter()
+            try:
+                for key, value in settings.items():
+                    setattr(self.agent.sgiql, key, value)
+                result = self.run_evaluation(self.out / "eval" / f"step_{self.step}" / name)
+            finally:
+                for key, value in before.items():
+                    setattr(self.agent.sgiql, key, value)
+            return {**result, "step": self.step, "eval_seconds": time.perf_counter() - started}
+
     return TimedTrainer(config)
+
+
+def curve_variants(experiment, run: resolve.Run) -> dict[str, dict]:
+    """{method: sgiql settings} of the run's derived methods evaluated along its curve (``curve``)."""
+    from hecrl_agents.evaluate import VARIANTS
+
+    methods = experiment.methods
+    return {m: VARIANTS[methods[m].variant] for m in run.derived if methods[m].curve}
 
 
 def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path]:
@@ -152,15 +179,19 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
     check_protocol(run)
     marker = json.loads((root / "recipe.json").read_text())
 
-    def partial(history: list[dict]) -> None:
-        """The trained method's result so far (``done: false``): curves of unfinished runs can be read,
-        and committed, while the sweep that resumes them is still to come."""
-        if history and history[-1]["step"] < run.config.steps:
-            result = _result(experiment, run, spec, marker, [dict(h) for h in history], run.method)
-            result.update(final=result["evaluations"][-1], done=False)
-            write_result(spec.results_dir, result)
+    curves = curve_variants(experiment, run)
 
-    trainer = _timed_trainer(run.config, on_evaluation=partial)
+    def partial(history: list[dict]) -> None:
+        """The trained method's result so far (``done: false``), and its curve variants': curves of
+        unfinished runs can be read, and committed, while the sweep that resumes them is still to come."""
+        if history and history[-1]["step"] < run.config.steps:
+            for name in [run.method, *curves]:
+                result = _result(experiment, run, spec, marker, [dict(h) for h in history], name)
+                if result["evaluations"]:
+                    result.update(final=result["evaluations"][-1], done=False)
+                    write_result(spec.results_dir, result)
+
+    trainer = _timed_trainer(run.config, on_evaluation=partial, variants=curves)
     trainer.run()
     history = [dict(h) for h in trainer.history]
     checkpoint = run.run_dir / "checkpoints" / f"{_checkpoint_name(experiment)}.pt"
@@ -169,7 +200,7 @@ def train_and_evaluate(experiment, run: resolve.Run, spec: JobSpec) -> list[Path
         method = experiment.methods[name]
         result = _result(experiment, run, spec, marker, history, name)
         extras = run_extras(experiment, run, name, checkpoint, spec.device)
-        if method.from_method:  # one evaluation of the trained run's checkpoint, with the variant
+        if method.from_method and not method.curve:  # one evaluation of the final checkpoint
             final = extras.pop("final")
             final["step"] = final.get("checkpoint_step", run.config.steps)
             result["evaluations"] = [final]
@@ -191,6 +222,11 @@ def _result(experiment, run: resolve.Run, spec: JobSpec, marker: dict, history: 
     method = experiment.methods[name]
     transitions = int(marker.get("transitions", {}).get("train", 0))
     last = history[-1]["step"] if history else None
+    videos = run.run_dir / "eval" / f"step_{last}"
+    evaluations = [{k: v for k, v in h.items() if k != "variants"} for h in history]
+    if method.curve:  # the variant's own evaluations, made beside the trained method's
+        evaluations = [h["variants"][name] for h in history if name in h.get("variants", {})]
+        videos = videos / name
     return {
         "schema": 1,
         "experiment": experiment.name,
@@ -228,8 +264,8 @@ def _result(experiment, run: resolve.Run, spec: JobSpec, marker: dict, history: 
             "eval_seconds": history[-1].get("eval_seconds_total") if history else None,
         },
         "created": now(),
-        "evaluations": history,
-        "videos": _videos(run.run_dir, run.run_dir / "eval" / f"step_{last}"),
+        "evaluations": evaluations,
+        "videos": _videos(run.run_dir, videos),
     }
 
 
@@ -289,7 +325,7 @@ def run_extras(experiment, run: resolve.Run, name: str, checkpoint: Path, device
     method = experiment.methods[name]
     folder = run.run_dir / "extras" / name
     out = {}
-    if method.from_method:
+    if method.from_method and not method.curve:
         out["final"] = _cached(
             folder / "final.json", lambda: _variant_eval(method, checkpoint, folder, device)
         )

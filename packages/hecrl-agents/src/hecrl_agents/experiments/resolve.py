@@ -179,6 +179,8 @@ def fingerprint(experiment: Experiment, run: Run) -> str:
     for method in methods.values():
         method.pop("label")
         method.pop("paper")
+        if not method["curve"]:
+            method.pop("curve")  # hashed only when set: results from before the key stay current
     evaluation = dataclasses.asdict(experiment.evaluation)
     return _hash([config, recipe_fingerprint(experiment, run.recipe), methods, evaluation])
 
@@ -329,6 +331,8 @@ def _check_method(experiment: Experiment, name: str, method: Method, targets: li
     else:
         if method.variant is not None:
             _fail(experiment, where, "variant needs from = METHOD (the trained method it evaluates)")
+        if method.curve:
+            _fail(experiment, where, "curve = true needs from = METHOD (the trained method it evaluates)")
         recipe = method_recipe(experiment, name)
         if recipe not in experiment.datasets:
             _fail(experiment, where, f"dataset = {recipe!r}: recipes are {', '.join(experiment.datasets)}")

@@ -126,6 +126,10 @@ class Method:
     """(TOML key `from`) evaluate the checkpoints of this method's runs instead of training."""
     variant: str | None = None
     """With `from`: an EC-SGIQL test-time variant (ec-iql, max-value, random-sample, ours)."""
+    curve: bool = False
+    """With `from`: evaluate the variant at every evaluation of the trained run (its own curve on the
+    same update axis, one more evaluation each time) instead of once on the final checkpoint. The
+    paper's EC-IQL is this: EC-SGIQL's checkpoints with the subgoals off (spec/agents.md, 1)."""
     paper: dict = field(default_factory=dict)
     """Paper table -> method name in the paper's results (main = "EC-SGIQL", ablation = "Ours")."""
 
