@@ -463,3 +463,40 @@ curve = true
     assert not (tmp_path / "runs/tiny/ec-sgiql/seed_0/extras/ec-iql/final.json").exists()
     curve = read_csv(tmp_path / "results/tiny/ec-iql/seed_0.csv")
     assert [int(r["step"]) for r in curve] == [10, 20]
+
+
+def test_sigterm_of_the_sweep_stops_its_jobs_with_their_checkpoints(tmp_path, shared_data):
+    """`kill PID` of hecrl-sweep (a cluster's time limit) stops it as Ctrl-C does: the running job saves
+    its checkpoint and exits, the sweep says it stopped and exits with 130, and no job is left running."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = tiny(tmp_path, updates=100_000).read_text().replace("seeds = [0, 1]", "seeds = [0]")
+    (tmp_path / "long.toml").write_text(path.replace("every = 10", "every = 100_000"))
+    hecrl_sweep = Path(sys.executable).with_name("hecrl-sweep")
+    command = [str(hecrl_sweep), str(tmp_path / "long.toml"), "--threads", "1", "--runs-dir",
+               str(tmp_path / "runs"), "--datasets-dir", str(shared_data), "--results-dir",
+               str(tmp_path / "results")]  # fmt: skip
+    sweep_process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = tmp_path / "runs/long/jobs/gciql-seed_0.log"
+    deadline = time.monotonic() + 240
+    while not (log.is_file() and "update" in log.read_text(errors="replace")):  # training has started
+        assert sweep_process.poll() is None and time.monotonic() < deadline, sweep_process.communicate()
+        time.sleep(0.5)
+    spec = str(tmp_path / "runs/long/jobs/gciql-seed_0.json")
+    os.kill(sweep_process.pid, signal.SIGTERM)
+    out, err = sweep_process.communicate(timeout=120)
+    assert sweep_process.returncode == 130, (out, err)
+    assert "STOPPED gciql-seed_0 (checkpoint saved)" in out and "the same command resumes" in err
+    assert (tmp_path / "runs/long/gciql/seed_0/checkpoints/latest.pt").is_file()
+    jobs_left = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and spec in (proc / "cmdline").read_bytes().decode(errors="replace"):
+                jobs_left.append(proc.name)
+        except OSError:
+            continue
+    assert not jobs_left

@@ -7,6 +7,7 @@ TrainConfig without running; ``--help`` lists every flag.
 
 from __future__ import annotations
 
+import signal
 import sys
 
 from hecrl_agents.cli.common import fail
@@ -25,13 +26,25 @@ def _show(config: SweepConfig) -> dict:
         fail(error)
 
 
+def _stop(signum, frame) -> None:
+    """SIGTERM of the sweep (``kill PID``, a cluster's time limit) stops it as Ctrl-C does: its local jobs
+    are stopped too (each saves its checkpoint), none is left running."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: list[str] | None = None) -> None:
     command = positional(SweepConfig, ["experiment"], ["EXPERIMENT"])
     config = parse(command, argv, prog="hecrl-sweep", description=__doc__, show=_show)
+    previous = signal.signal(signal.SIGTERM, _stop)
     try:
         outcome = run_sweep(config)
     except ERRORS as error:
         fail(error)
+    except KeyboardInterrupt as stop:  # the launcher stopped its running jobs, each saving its checkpoint
+        print(f"stopped ({stop or 'Ctrl-C'}): the same command resumes every unfinished run", file=sys.stderr)
+        sys.exit(130)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if outcome.failed:
         for failure in outcome.failed:
             if failure.stopped:

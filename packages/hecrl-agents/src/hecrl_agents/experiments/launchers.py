@@ -132,9 +132,16 @@ class LocalLauncher:
                 time.sleep(0.2)
         except KeyboardInterrupt:
             for process, *_ in running.values():  # only the processes this launcher started
-                process.terminate()
-            for process, *_ in running.values():
+                process.terminate()  # a training job saves its checkpoint at the update in progress
+            for index, (process, _, handle, _) in running.items():
                 process.wait()
+                handle.close()
+                how = (
+                    "checkpoint saved"
+                    if process.returncode == STOPPED_EXIT
+                    else f"exit code {process.returncode}"
+                )
+                say(f"STOPPED {specs[index].name} ({how})")
             raise
         return [outcomes[i] for i in range(len(specs))]
 
