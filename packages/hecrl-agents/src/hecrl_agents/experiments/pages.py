@@ -212,7 +212,7 @@ def _budget_section(summary: ExperimentSummary) -> str:
 def _curve_section(summary: ExperimentSummary, assets: Path, link, threshold: float) -> str:
     metric = summary.metric
     series = {m.label: m.curves(metric) for m in summary.methods}
-    series = {label: c for label, c in series.items() if c and len(c[0]) > 1}
+    series = {label: c for label, c in series.items() if c}  # one evaluation so far: a marker
     if not series:
         return ""
     name = METRIC_NAMES.get(metric, metric)
