@@ -203,43 +203,21 @@ def test_eval_on_an_env_with_another_observation_shape_fails_clearly(dataset, tm
         )
 
 
-def test_hecrl_eval_cli(dataset, tmp_path):
+def test_hecrl_eval_cli(dataset, tmp_path, capsys):
+    """As a process once (the entry point's own start); its argument errors in process (no torch import
+    to wait for)."""
+    from hecrl_agents.cli.eval import main as eval_main
+
     train(dataset, tmp_path / "e", 2)
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "hecrl_agents.cli.eval",
-            "--checkpoint",
-            str(tmp_path / "e/checkpoints/latest.pt"),
-            "--eval.episodes",
-            "2",
-            "--eval.max-steps",
-            "5",
-            "--eval.videos",
-            "0",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    checkpoint = str(tmp_path / "e/checkpoints/latest.pt")
+    command = [sys.executable, "-m", "hecrl_agents.cli.eval", "--checkpoint", checkpoint]
+    command += ["--eval.episodes", "2", "--eval.max-steps", "5", "--eval.videos", "0"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert json.loads((tmp_path / "e/eval/latest/metrics.json").read_text())["mean"]["episodes"] == 2
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "hecrl_agents.cli.eval",
-            "--checkpoint",
-            str(tmp_path / "e/checkpoints/latest.pt"),
-            "--eval.episode",
-            "2",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert bad.returncode == 2 and "--eval.episodes" in bad.stderr
+    with pytest.raises(SystemExit) as bad:
+        eval_main(["--checkpoint", checkpoint, "--eval.episode", "2"])
+    assert bad.value.code == 2 and "--eval.episodes" in capsys.readouterr().err
 
 
 def test_stable_baselines3_evaluate_policy(dataset, tmp_path):
