@@ -96,7 +96,12 @@ def assert_same_training(plain, compiled, name: str, updates: int = 3) -> None:
 AGENT_NAMES = ("gciql", "hiql", "ec-iql", "ec-sgiql", "ec-sgiql-awr", "ec-diffuser")
 
 
-@pytest.mark.parametrize("name", AGENT_NAMES)
+# EC-SGIQL's update runs EC-IQL's own V, Q and pi losses before its subgoal model's (ECSGIQL.update calls
+# ECIQL's), so its case traces those three too; EC-IQL alone (about 40 s of tracing) runs with -m slow.
+DEFAULT_RUN = [pytest.param(n, marks=pytest.mark.slow) if n == "ec-iql" else n for n in AGENT_NAMES]
+
+
+@pytest.mark.parametrize("name", DEFAULT_RUN)
 def test_compiled_updates_match_eager(name):
     plain, compiled = build(name), build(name)
     compile_agent(compiled, backend="aot_eager")
