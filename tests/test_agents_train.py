@@ -249,6 +249,8 @@ def test_hecrl_eval_subgoal_options(dataset, tmp_path, capsys):
     assert sweep["2"]["env_id"] == "hecrl_envs:HECRL/PPP-Cube-2-v0" and sweep["2"]["num_subgoals"] == 28
     eval_main(["--checkpoint", checkpoint, "--variant", "ec-iql", *EVAL_TINY, "--eval.videos", "1"])
     assert (tmp_path / "g/eval/latest/episode_000.mp4").stat().st_size > 1000
+    without = json.loads((tmp_path / "g/eval/latest/metrics.json").read_text())["mean"]
+    assert without["num_subgoals"] == 0  # the subgoals off: none recorded as used
     for bad, message in [
         (["--sgiql.num-samples", "0"], "num_samples must be >= 1, got 0"),
         (["--sgiql.subgoal-interval", "0"], "subgoal_interval must be >= 1, got 0"),

@@ -117,6 +117,9 @@ def subgoals_for_episode_limit(agent, limit: int | None):
     if settings is None:
         yield None
         return
+    if getattr(settings, "disable_subgoals", False):  # EC-SGIQL acting as EC-IQL: toward the goal only
+        yield 0
+        return
     if settings.num_subgoals is not None or limit is None:
         yield num_subgoals(settings.num_subgoals)
         return
