@@ -225,11 +225,16 @@ def main() -> None:
     text = "\n".join(lines)
     print(text)
     if not args.quick:
+        load_after = os.getloadavg()[0]
+        shared = (
+            "above the core count: other jobs shared the machine"
+            if max(load_before, load_after) > cores
+            else "not above the core count, its own env workers included"
+        )
         extra = (
             f"{episodes} episodes per evaluation; best of {rounds} rounds taken in turns; run time "
             f"{time.perf_counter() - started:.0f} s; 1-minute load average {load_before:.1f} at the start, "
-            f"{os.getloadavg()[0]:.1f} at the end (its own env workers count; above the core count: other "
-            "jobs shared the machine)",
+            f"{load_after:.1f} at the end ({shared})",
             "untrained agents of the paper's sizes (GCIQL 4 x 512 MLPs; EIT d = 64, diffuser 8 layers); "
             "(c) an untrained DLP (paper architecture, K = 20 per view, fp32): the cost of a step, not a "
             "result",
