@@ -214,3 +214,46 @@ def test_seeds_stopped_at_different_updates_are_compared_at_their_common_budget(
     assert method.final("success").mean == pytest.approx(40.0)
     same = MethodSummary("gciql", "GCIQL", None, {}, [result(0, [0.1, 0.5]), result(1, [0.2, 0.3])])
     assert same.common_step() is None and same.final_values("success") == [0.5, 0.3]
+
+
+def test_a_finished_runs_video_is_published_beside_the_page_and_survives_without_runs(tmp_path):
+    from hecrl_agents.experiments import pages
+    from hecrl_agents.experiments.summary import MethodSummary
+
+    def run(seed, done, step):
+        run_dir = tmp_path / "runs" / f"seed_{seed}"
+        video = run_dir / "eval" / f"step_{step}" / "episode_000.mp4"
+        video.parent.mkdir(parents=True)
+        video.write_bytes(b"mp4 of seed %d" % seed)
+        return {
+            "seed": seed,
+            "done": done,
+            "run_dir": str(run_dir),
+            "videos": [str(video.relative_to(run_dir))],
+        }
+
+    method = MethodSummary(
+        "gciql", "GCIQL", None, {}, [run(0, False, 500), run(1, True, 1000), run(2, True, 1000)]
+    )
+    summary = type("Summary", (), {"methods": [method]})()
+    assets = tmp_path / "pages" / "exp"
+    link = lambda path: str(path.relative_to(tmp_path))  # noqa: E731
+    text = pages._video_section(summary, assets, link)
+    kept = assets / "videos" / "gciql-seed_1-step_1000.mp4"
+    assert kept.read_bytes() == b"mp4 of seed 1"  # the first finished seed, copied once
+    assert sorted(p.name for p in (assets / "videos").iterdir()) == [kept.name]
+    assert "[seed 1, 1,000 updates](pages/exp/videos/gciql-seed_1-step_1000.mp4)" in text
+    assert (
+        "[seed 0, 500 updates]" in text and "[seed 2, 1,000 updates]" in text
+    )  # the rest: this machine only
+    import shutil
+
+    shutil.rmtree(tmp_path / "runs")  # a fresh clone: no runs directory, the published copy remains
+    method_there = MethodSummary("gciql", "GCIQL", None, {}, method.results)
+    text = pages._video_section(type("Summary", (), {"methods": [method_there]})(), assets, link)
+    assert "gciql-seed_1-step_1000.mp4" in text and "this machine only" not in text
+    big = MethodSummary("hiql", "HIQL", None, {}, [run(3, True, 10)])
+    (tmp_path / "runs" / "seed_3" / "eval" / "step_10" / "episode_000.mp4").write_bytes(
+        b"0" * (pages.VIDEO_LIMIT + 1)
+    )
+    assert pages.published_video(big, assets) is None  # too large for the repository: not copied

@@ -3,14 +3,20 @@
 ``docs/results/<experiment>.md`` holds: the setup, the final numbers in the paper's layout (one row,
 a column per method: mean ± std over seeds [stratified-bootstrap 95% interval], the paper's numbers
 underneath), the budget of every method, the learning curves (figure and table), the updates to a
-success threshold, factoredness and generalisation where measured, and links to rollout videos that
-exist on this machine. The CSVs (``final.csv``, ``curve.csv``, ...) hold the same numbers.
+success threshold, factoredness and generalisation where measured, and links to rollout videos. The
+CSVs (``final.csv``, ``curve.csv``, ...) hold the same numbers.
+
+Videos live in the runs directory, outside git. The final video of one finished seed per method is
+copied beside the page (``<assets>/videos/``, at most ``VIDEO_LIMIT`` bytes, written once: a finished
+run's video never changes), so the committed page links a video that a fresh clone has too; videos of
+runs still in progress are linked where they are, for this machine only.
 """
 
 from __future__ import annotations
 
 import csv
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +26,7 @@ from hecrl_agents.experiments.paper import PaperResults
 from hecrl_agents.experiments.stats import Aggregate, updates_to_threshold
 from hecrl_agents.experiments.summary import ExperimentSummary, MethodSummary, minutes
 
+VIDEO_LIMIT = 2_000_000  # bytes: the repository keeps small, deliberate videos only
 METRIC_NAMES = {
     "success": "success (%)",
     "final_coverage": "coverage (%)",
@@ -80,7 +87,7 @@ def write_page(
     parts.append(_probe_section(summary, assets, link))
     parts.append(_factoredness_section(summary, paper, assets, link))
     parts.append(_generalisation_section(summary, paper, assets, link))
-    parts.append(_video_section(summary, link))
+    parts.append(_video_section(summary, assets, link))
     page.write_text("\n".join(p for p in parts if p).rstrip() + "\n")
     return page
 
@@ -416,17 +423,58 @@ def _generalisation_section(summary: ExperimentSummary, paper: PaperResults, ass
     )
 
 
-def _video_section(summary: ExperimentSummary, link) -> str:
-    lines = []
+def _video_step(path: Path) -> str:
+    """The updates of the evaluation a video comes from: its ``step_N`` folder (variants sit below it)."""
+    steps = [part.removeprefix("step_") for part in Path(path).parts if part.startswith("step_")]
+    return steps[-1] if steps and steps[-1].isdigit() else "0"
+
+
+def published_video(method: MethodSummary, assets: Path) -> Path | None:
+    """The method's video beside the page: copied once from its first finished seed that has one."""
+    folder = assets / "videos"
+    kept = sorted(folder.glob(f"{method.name}-seed_*.mp4"))
+    if kept:
+        return kept[0]
+    for r in sorted(method.results, key=lambda r: r["seed"]):
+        if not r.get("done"):
+            continue
+        run_dir = Path(r.get("run_dir", ""))
+        for video in r.get("videos", []):
+            source = run_dir / video
+            if source.is_file() and source.stat().st_size <= VIDEO_LIMIT:
+                step = _video_step(Path(video))
+                target = folder / f"{method.name}-seed_{r['seed']}-step_{step}.mp4"
+                folder.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(source, target)
+                return target
+    return None
+
+
+def _video_section(summary: ExperimentSummary, assets: Path, link) -> str:
+    kept, local = [], []
     for method in summary.methods:
-        videos = method.videos()
-        if videos:
-            links = ", ".join(f"[seed {seed}: {path.name}]({link(path)})" for seed, path in videos)
-            lines.append(f"- {method.label}: {links}")
-    if not lines:
+        video = published_video(method, assets)
+        if video is not None:
+            seed, _, step = video.stem.removeprefix(f"{method.name}-seed_").partition("-step_")
+            kept.append(f"- {method.label}: [seed {seed}, {int(step):,} updates]({link(video)})")
+        published_seed = None if video is None else int(video.stem.split("-seed_")[1].split("-")[0])
+        others = [(seed, path) for seed, path in method.videos() if seed != published_seed]
+        if others:
+            links = ", ".join(
+                f"[seed {seed}, {int(_video_step(path)):,} updates]({link(path)})" for seed, path in others
+            )
+            local.append(f"- {method.label}: {links}")
+    if not kept and not local:
         return ""
-    return (
-        "## Rollout videos\n\nOn this machine only (videos live in the runs directory, outside git):\n\n"
-        + "\n".join(lines)
-        + "\n"
-    )
+    out = ["## Rollout videos\n"]
+    if kept:
+        out.append(
+            "The final evaluation's first episode of one finished seed per method (the agent's view beside "
+            "the goal):\n\n" + "\n".join(kept) + "\n"
+        )
+    if local:
+        out.append(
+            "On this machine only (the latest evaluation of each run; videos live in the runs directory, "
+            "outside git):\n\n" + "\n".join(local) + "\n"
+        )
+    return "\n".join(out)
