@@ -134,7 +134,7 @@ def loss_curve(run: Path) -> tuple[str, np.ndarray] | None:
     for events in sorted((run / "tensorboard").glob("events.*")):
         acc = EventAccumulator(str(events), size_guidance={"scalars": 0})
         acc.Reload()
-        for tag in ("diffuser/loss", "goal_actor/loss"):
+        for tag in ("train/diffuser/loss", "train/goal_actor/loss"):
             if tag in acc.Tags()["scalars"]:
                 for event in acc.Scalars(tag):
                     points[event.step] = (tag, event.value)
@@ -182,7 +182,9 @@ def plot(path: Path, arrays: dict[str, dict], losses: dict[str, tuple[str, np.nd
     axes[3].legend(fontsize=7, markerscale=4)
     if losses:
         for label, (tag, curve) in losses.items():
-            axes[4].plot(curve[:, 0], curve[:, 1], label=f"{label} ({tag})")
+            width = max(1, len(curve) // 50)  # a running mean over about 2% of the run
+            smooth = np.convolve(curve[:, 1], np.ones(width) / width, mode="valid")
+            axes[4].plot(curve[width - 1 :, 0], smooth, label=f"{label} ({tag.removeprefix('train/')})")
         axes[4].set(xlabel="update", ylabel="training loss", yscale="log", title="subgoal model loss")
         axes[4].legend(fontsize=7)
     fig.suptitle(title)
