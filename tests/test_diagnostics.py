@@ -114,3 +114,26 @@ def test_the_probes_run_on_the_agents(tmp_path, agent_class):
         assert result["q_action_grad"] == 0.0
     else:
         assert result["q_action_grad"] > 0.0
+
+
+def test_the_subgoal_distribution_script_counts_moved_cubes_and_heights():
+    """experiments/diagnostics/subgoal_distribution.py (row c's in-distribution check): a subgoal that
+    moves one cube by 1 (x10 scale) counts 1, an unchanged one 0; heights are the cubes' z'."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "experiments" / "diagnostics" / "subgoal_distribution.py"
+    spec = importlib.util.spec_from_file_location("subgoal_distribution", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    identity = np.eye(4, dtype=np.float32)  # agent and three cubes, one-hot identities after 6 features
+    s = np.concatenate([np.zeros((4, 6), np.float32), identity], axis=1)
+    s[1:, 2] = 0.2  # cubes on the table
+    moved = s.copy()
+    moved[2, 0] += 1.0
+    states, subgoals = np.stack([s, s]), np.stack([s, moved[[0, 3, 2, 1]]])  # entity order is free
+    row, arrays = module.describe("test", 0, states, subgoals, np.array([0.0, 1.0]))
+    assert arrays["counts"].tolist() == [0, 1]
+    assert row["modified_cubes"] == 0.5 and row["histogram"] == "1 1 0 0"
+    assert row["cube_z_median"] == pytest.approx(0.2) and row["cube_z_off_table"] == 0.0
+    assert row["nearest_frame_median"] == 0.5
