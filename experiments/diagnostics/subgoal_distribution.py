@@ -243,7 +243,8 @@ def main() -> None:
                 continue  # the AWR model's one output is its choice
             row, arrays[name] = describe(name, step, states, subs, nearest_distance(agent, subs, reference))
             rows.append(row)
-        curve = loss_curve(path.parent.parent)
+        run = next((d for d in (path.parent, path.parent.parent) if (d / "tensorboard").is_dir()), None)
+        curve = None if run is None else loss_curve(run)
         if curve is not None:
             losses[label] = curve
     out = Path(args.out)
