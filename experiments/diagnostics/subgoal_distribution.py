@@ -9,7 +9,8 @@ source, the subgoals with the data's own:
 - ``data``: the dataset's subgoal frame for the pair (the reference);
 - ``<label> samples``: every raw candidate of the subgoal model (the diffuser's N samples; the AWR
   model's one output);
-- ``<label> chosen``: the candidate Algorithm 1 picks (the subgoal the agent heads for).
+- ``<label> chosen``: the candidate Algorithm 1 picks among those same ``--samples`` candidates (the
+  agent's own N is 256 on PPP-Cube; ``--samples 256`` reproduces its choice, at 16x the sampling cost).
 
 Per source: modified cubes (matched by identity, moved beyond 4 mm, as in ``hecrl_agents.generalisation``),
 the cubes' heights z' (10 z; a cube resting on the table has z' = 0.2), and the distance from each
@@ -107,7 +108,8 @@ def describe(
 def checkpoint_subgoals(
     agent, s: np.ndarray, g: np.ndarray, samples: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Raw candidates (P, N, M, F), the chosen subgoal (P, M, F) and their states repeated (P N, M, F)."""
+    """Raw candidates (P, N, M, F), the chosen subgoal (P, M, F) and their states repeated (P N, M, F).
+    Selection runs over the same ``samples`` candidates (the agent's num_samples is set to it)."""
     cfg = agent.sgiql
     cfg.num_samples = samples
     sn, gn = agent.prepare(s), agent.prepare(g)

@@ -453,11 +453,11 @@ def published_video(method: MethodSummary, assets: Path) -> Path | None:
 def _video_section(summary: ExperimentSummary, assets: Path, link) -> str:
     kept, local = [], []
     for method in summary.methods:
-        video = published_video(method, assets)
-        if video is not None:
+        video, published_seed = published_video(method, assets), None
+        if video is not None:  # named <method>-seed_<s>-step_<n>.mp4
             seed, _, step = video.stem.removeprefix(f"{method.name}-seed_").partition("-step_")
+            published_seed = int(seed)
             kept.append(f"- {method.label}: [seed {seed}, {int(step):,} updates]({link(video)})")
-        published_seed = None if video is None else int(video.stem.split("-seed_")[1].split("-")[0])
         others = [(seed, path) for seed, path in method.videos() if seed != published_seed]
         if others:
             links = ", ".join(
