@@ -110,20 +110,12 @@ def checkpoint_subgoals(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Raw candidates (P, N, M, F), the chosen subgoal (P, M, F) and their states repeated (P N, M, F).
     Selection runs over the same ``samples`` candidates (the agent's num_samples is set to it)."""
-    cfg = agent.sgiql
-    cfg.num_samples = samples
+    agent.sgiql.num_samples = samples
     sn, gn = agent.prepare(s), agent.prepare(g)
     rows = np.arange(len(s))
     agent.reset_episode(rows, rows)
-    if cfg.generator == "diffusion":  # the candidates propose_subgoals draws (same per-row seeds)
-        generators = agent._row_generators(rows, cfg.sample_seed, sn.device)
-        raw = agent.subgoal_model.sample(
-            sn, gn, samples, generator=generators, denoise=agent.sampling["denoise"]
-        )
-        agent.reset_episode(rows, rows)
-    chosen = agent.propose_subgoals(sn, gn, rows)[0]
-    if cfg.generator != "diffusion":
-        raw = chosen[:, None]
+    chosen, info = agent.propose_subgoals(sn, gn, rows)
+    raw = info.get("candidates", chosen[:, None])  # the AWR model: its one output
     unnorm = agent.normalizer.unnormalize
     return unnorm(raw).numpy(), unnorm(chosen).numpy(), np.repeat(s, raw.shape[1], axis=0)
 

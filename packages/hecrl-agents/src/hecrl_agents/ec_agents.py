@@ -231,7 +231,8 @@ class ECSGIQL(ECIQL):
     @torch.no_grad()
     def propose_subgoals(self, s: torch.Tensor, g: torch.Tensor, rows=None) -> tuple[torch.Tensor, dict]:
         """One subgoal per row of normalised (s, g), (R, M, F): Algorithm 1 over N diffusion samples
-        (one batched reverse chain and one batched value call), or the AWR model's output.
+        (one batched reverse chain and one batched value call), or the AWR model's output. The info
+        dict holds the N candidates (R, N, M, F) and their values.
 
         Each env row draws its candidates from its own generator, seeded from (``sample_seed``, the row's
         episode number; ``rows``: the env rows, default 0..R-1), so an episode's subgoals do not depend on
@@ -264,7 +265,12 @@ class ECSGIQL(ECIQL):
             cfg.use_filter,
             cfg.strict_ties,
         )
-        info.update(goal_values=goal_values, reach_values=reach_values, direct_values=direct_values)
+        info.update(
+            candidates=candidates,
+            goal_values=goal_values,
+            reach_values=reach_values,
+            direct_values=direct_values,
+        )
         return chosen, info
 
     @property
