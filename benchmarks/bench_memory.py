@@ -24,8 +24,13 @@ For each dataset, one at a time (each is deleted before the next is written):
    where the keys fit comfortably: 1.5 x their size + 4 GB within the available memory). Updates/s is
    over the 200 updates.
 3. Sampler speed: batches of 512 per second of ``GoalConditionedSampler`` (the WindowSampler is not
-   measured) from each of those stores, in one process, taking turns of 50 batches; the ratio memmap /
-   RAM is the median of per-turn ratios (target >= 0.7 while the cache fits in the page cache).
+   measured) from each of those stores, in one process, taking turns of 50 batches after a warm-up
+   (every page of the uncapped memmap cache read once, as a long run does, then 50 batches each); the
+   ratio memmap / RAM is the median of per-turn ratios (target >= 0.7 while the cache fits in the page
+   cache). The
+   memmap store's page faults that read from disk (``ru_majflt``) are counted per batch: above zero the
+   cache did not stay in the page cache beside the RAM store's copy in the same process, and the ratio
+   measures the disk, not the memmap path.
 
 Every layout trains GCIQL (the paper's MLPs, on the flattened frames): the data path, which is what is
 measured, is the same for every agent but EC-Diffuser, and the entity agents' updates are too slow on a
@@ -35,6 +40,8 @@ system's temporary directory, outside the repository) and are removed.
 
     .venv/bin/python benchmarks/bench_memory.py          # full run (~1 h), appends to docs/benchmarks.md
     .venv/bin/python benchmarks/bench_memory.py --quick  # 10k and 20k frames, 10 updates, never appends
+    .venv/bin/python benchmarks/bench_memory.py --sampler-only --layouts dlp  # cache builds and sampler speed
+                                                    # only; appends its own section
 """
 
 from __future__ import annotations
@@ -218,19 +225,35 @@ def child_sampler(dataset: str, kinds: str, cap_gb: str) -> dict:
         )
         reward = samplers[kind].reward_fn
     rates = {kind: [] for kind in samplers}
-    for sampler in samplers.values():  # warm-up: first touches of the arrays' pages
+    faults = dict.fromkeys(samplers, 0)
+    if "memmap" in samplers:  # a long run maps every page of the cache once; do it here, in one pass
+        for array in samplers["memmap"].store.arrays.values():
+            for start in range(0, len(array), 1 << 16):
+                np.asarray(array[start : start + (1 << 16)]).max()
+    for sampler in samplers.values():  # warm-up: first touches of the other arrays' pages
         for _ in range(TURN):
             sampler.sample()
     for _ in range(TURNS):
         for kind, sampler in samplers.items():
+            before = _major_faults()
             started = time.perf_counter()
             for _ in range(TURN):
                 sampler.sample()
             rates[kind].append(TURN / (time.perf_counter() - started))
+            faults[kind] += _major_faults() - before
     out = {kind: float(np.median(r)) for kind, r in rates.items()}
+    # reads from disk, not from the page cache: the cache did not stay cached beside the other stores
+    out["major_faults_per_batch"] = {kind: n / (TURN * TURNS) for kind, n in faults.items()}
     if "ram" in rates:
         out["ratio"] = float(np.median(np.array(rates["memmap"]) / np.array(rates["ram"])))
     return out
+
+
+def _major_faults() -> int:
+    """Page faults of this process that read from disk so far."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_majflt
 
 
 CHILDREN = {"build": child_build, "train": child_train, "sampler": child_sampler}
@@ -305,8 +328,8 @@ def table(rows: list[dict], cap_gb: float) -> str:
     lines = [
         "| layout | frames | on disk GB | cache GB | cache build s | reopen s | peak RSS GB (anon / file): "
         f"memmap | memmap, cap {cap_gb:g} GB | RAM | updates/s memmap / capped / RAM "
-        "| sampler batches/s memmap / capped / RAM | memmap / RAM |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| sampler batches/s memmap / capped / RAM | memmap / RAM | memmap disk reads per batch |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         runs, speed = r["runs"], r["speed"]
@@ -316,11 +339,13 @@ def table(rows: list[dict], cap_gb: float) -> str:
         bps = " / ".join(f"{speed[k]:.0f}" if k in speed else "-" for k in ("memmap", "capped", "ram"))
         layout = LAYOUTS[r["layout"]]
         ratio = f"{speed['ratio']:.2f}" if "ratio" in speed else "-"
+        reads = speed.get("major_faults_per_batch", {}).get("memmap")
+        reads = "-" if reads is None else f"{reads:.1f}"
         lines.append(
             f"| {r['layout']} {layout.shape} {layout.dtype} | {r['frames']:,} | {gb(r['disk'])} "
             f"| {gb(r['cache_bytes'])} | {r['build_s']:.1f} | {r['reopen_s']:.1f} "
             f"| {rss(runs.get('memmap'))} | {rss(runs.get('capped'))} | {rss(runs.get('ram'))} "
-            f"| {ups} | {bps} | {ratio} |"
+            f"| {ups} | {bps} | {ratio} | {reads} |"
         )
     return "\n".join(lines)
 
@@ -350,6 +375,8 @@ def main() -> None:
         help="where the datasets go (removed after; needs about 12 GB free)",
     )
     parser.add_argument("--layouts", default=",".join(LAYOUTS), help="comma-separated subset of layouts")
+    parser.add_argument("--sizes", default=None, help="comma-separated frame counts (default: 0.25M, 1M, 3M)")
+    parser.add_argument("--sampler-only", action="store_true", help="cache builds and sampler speed only")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("args", nargs="*", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -361,6 +388,10 @@ def main() -> None:
     from report import append_section, machine_info
 
     sizes = QUICK_SIZES if args.quick else FULL_SIZES
+    if args.sizes:
+        sizes = tuple(int(n) for n in args.sizes.split(","))
+    some_layouts = args.layouts != ",".join(LAYOUTS)
+    partial = args.quick or args.sizes is not None or (some_layouts and not args.sampler_only)
     updates = str(QUICK_UPDATES if args.quick else UPDATES)
     cap = CAP_GB * 1e-3 if args.quick else CAP_GB  # quick: a cap the small caches exceed
     base = Path(args.data_dir) / "bench_memory"
@@ -381,7 +412,7 @@ def main() -> None:
             if 1.5 * build["cache_bytes"] + 4e9 < available_bytes():
                 kinds.append("ram")
             runs = {}
-            for kind in kinds:
+            for kind in [] if args.sampler_only else kinds:
                 storage, limit = (
                     ("ram", "none") if kind == "ram" else ("memmap", str(cap) if kind == "capped" else "none")
                 )
@@ -396,17 +427,19 @@ def main() -> None:
     shutil.rmtree(base, ignore_errors=True)
     elapsed = time.perf_counter() - started
 
-    body = table(rows, cap) + "\n\n" + "\n".join(slopes(rows)) + "\n"
+    body = table(rows, cap) + "\n\n" + ("" if args.sampler_only else "\n".join(slopes(rows)) + "\n")
     print(body)
-    if args.quick:
-        print("(quick run: not appended)")
+    if partial:
+        print("(a partial run: --quick, --sizes, or --layouts without --sampler-only; not appended)")
         return
     info = machine_info(("numpy", "torch"))
+    work = "sampler speed only, no training" if args.sampler_only else f"{UPDATES} updates; agent: GCIQL"
     extra = (
-        f"run time {elapsed:.0f} s; batch {BATCH}; {UPDATES} updates; agent: GCIQL (defaults)",
+        f"run time {elapsed:.0f} s; batch {BATCH}; {work}",
         f"memory available at the end: {gb(available_bytes())} GB",
     )
-    append_section("bench_memory.py", info, body, extra)
+    name = "bench_memory.py --sampler-only" if args.sampler_only else "bench_memory.py"
+    append_section(name, info, body, extra)
 
 
 if __name__ == "__main__":
