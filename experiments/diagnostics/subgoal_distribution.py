@@ -147,32 +147,56 @@ def plot(path: Path, arrays: dict[str, dict], losses: dict[str, tuple[str, np.nd
     panels = 5 if losses else 4
     fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 3.8))
     names = list(arrays)
+    colours = {name: f"C{k}" for k, name in enumerate(names)}  # one colour per source in every panel
     m = max(int(a["counts"].max()) for a in arrays.values()) + 1
     width = 0.8 / len(names)
     for k, name in enumerate(names):
         hist = np.bincount(arrays[name]["counts"], minlength=m) / len(arrays[name]["counts"])
-        axes[0].bar(np.arange(m) + k * width, hist, width, label=name)
+        axes[0].bar(np.arange(m) + k * width, hist, width, label=name, color=colours[name])
     axes[0].set_xticks(np.arange(m) + 0.4 - width / 2, [str(k) for k in range(m)])
     axes[0].set(xlabel="modified cubes", ylabel="fraction of subgoals", title="cubes moved (> 4 mm)")
     axes[0].legend(fontsize=7)
     edges = np.linspace(0, 3.0, 61)
     for name in names:
         axes[1].hist(
-            np.clip(arrays[name]["z"], 0, 3.0), bins=edges, histtype="step", density=True, label=name
+            np.clip(arrays[name]["z"], 0, 3.0),
+            bins=edges,
+            histtype="step",
+            density=True,
+            label=name,
+            color=colours[name],
         )
     axes[1].set(xlabel="cube height z' (table: 0.2)", ylabel="density", yscale="log", title="cube heights")
     top = max(np.quantile(a["distances"], 0.99) for a in arrays.values())
     for name in names:
         d = arrays[name]["distances"]
-        axes[2].hist(np.clip(d, 0, top), bins=50, range=(0, top), histtype="step", density=True, label=name)
+        axes[2].hist(
+            np.clip(d, 0, top),
+            bins=50,
+            range=(0, top),
+            histtype="step",
+            density=True,
+            label=name,
+            color=colours[name],
+        )
     axes[2].set(
         xlabel="distance to nearest dataset frame (normalised)", ylabel="density", title="in distribution?"
     )
+    data_xy = arrays["data"]["xy"]
+    low, high = data_xy.min(axis=0) - 1.0, data_xy.max(axis=0) + 1.0  # the data's area; outliers counted
+    outside = 0
     for name in names:
         if name == "data" or name.endswith("samples"):
             xy = arrays[name]["xy"]
-            axes[3].scatter(xy[:, 0], xy[:, 1], s=2, alpha=0.3, label=name)
-    axes[3].set(xlabel="x'", ylabel="y'", title="cube positions, top view")
+            outside += int((np.any(xy < low, axis=1) | np.any(xy > high, axis=1)).sum())
+            axes[3].scatter(xy[:, 0], xy[:, 1], s=2, alpha=0.3, label=name, color=colours[name])
+    axes[3].set(
+        xlabel="x'",
+        ylabel="y'",
+        xlim=(low[0], high[0]),
+        ylim=(low[1], high[1]),
+        title=f"cube positions, top view ({outside} beyond the axes)",
+    )
     axes[3].legend(fontsize=7, markerscale=4)
     if losses:
         for label, (tag, curve) in losses.items():
@@ -249,7 +273,10 @@ def main() -> None:
         writer.writerows(rows)
     for row in rows:
         print(", ".join(f"{k} {row[k]}" for k in FIELDS))
-    updates = ", ".join(f"{label} {int(saved.get('step', 0)):,}" for label, _, _, saved in checkpoints)
+    updates = ", ".join(
+        label if f"{int(saved.get('step', 0)):,}" in label else f"{label} {int(saved.get('step', 0)):,}"
+        for label, _, _, saved in checkpoints
+    )
     plot(Path(args.plot), arrays, losses, f"{dataset.env_id}: subgoals against the data (updates: {updates})")
     print(f"wrote {out} and {args.plot}")
 
