@@ -27,10 +27,9 @@ For each dataset, one at a time (each is deleted before the next is written):
    measured) from each of those stores, in one process, taking turns of 50 batches after a warm-up
    (every page of the uncapped memmap cache read once, as a long run does, then 50 batches each); the
    ratio memmap / RAM is the median of per-turn ratios (target >= 0.7 while the cache fits in the page
-   cache). The
-   memmap store's page faults that read from disk (``ru_majflt``) are counted per batch: above zero the
-   cache did not stay in the page cache beside the RAM store's copy in the same process, and the ratio
-   measures the disk, not the memmap path.
+   cache). The memmap store's page faults that read from disk (``ru_majflt``) are counted per batch:
+   above zero, the cache did not stay in the page cache beside the RAM store's copy in the same process,
+   and the ratio measures the disk, not the memmap path.
 
 Every layout trains GCIQL (the paper's MLPs, on the flattened frames): the data path, which is what is
 measured, is the same for every agent but EC-Diffuser, and the entity agents' updates are too slow on a
