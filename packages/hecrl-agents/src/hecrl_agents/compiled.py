@@ -23,11 +23,13 @@ from torch.utils._pytree import tree_map
 
 COMPILE_CHOICES = ("auto", "on", "off")
 LEGACY = {"true": "on", "false": "off"}  # configs saved when ``compile`` was a bool
-# "auto" compiles runs of at least this many (remaining) updates: about 5x EC-IQL's break-even with a
-# cold compile cache that benchmarks/bench_compile.py measured on the 2-core CPU (2,106 updates,
-# docs/benchmarks.md), so that a busy machine still pays it back; shorter runs (smoke runs, tests)
-# stay eager. It was 20,000, which left a ladder run resumed at 2,500 of 20,000 eager.
-AUTO_MIN_UPDATES = 10_000
+# "auto" compiles runs of at least this many (remaining) updates. benchmarks/bench_compile.py measured
+# the break-even with a cold compile cache at 2,106 updates (EC-IQL, bfloat16, 2 threads, an AMX CPU) and
+# at 807 / 1,192 (EC-SGIQL / EC-IQL, float32, 1 thread as in a sweep job, beside two training jobs, a CPU
+# without native bfloat16; docs/benchmarks.md); with a warm cache (a sweep's next job) it is under 100.
+# 3,000 clears every cold figure; shorter runs (smoke runs, tests) stay eager. It was 10,000, which left
+# a 10,000-update ladder run resumed at 6,000 eager at 1.34x the compiled time per update.
+AUTO_MIN_UPDATES = 3_000
 # ... and only the agents whose compiled update measured faster (bench_ec_agents.py: the EIT agents'
 # elementwise chains fuse); the flat MLP agents' updates are matmul-bound and compiled no faster
 # (bench_agents.py), and EC-Diffuser's compiled update is unmeasured.
