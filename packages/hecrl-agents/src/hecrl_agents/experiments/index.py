@@ -84,7 +84,7 @@ def _experiment_section(summary: ExperimentSummary, paper: PaperResults, page: s
     rows = []
     for method in summary.methods:
         aggregate = method.final(metric)
-        ours = f"{aggregate.text()} ({aggregate.n} seeds)" if aggregate else "-"
+        ours = f"{aggregate.text()} ({aggregate.seeds()})" if aggregate else "-"
         reset = method.final("solved_at_reset")
         if reset is not None:
             ours += f"; solved at reset {reset.mean:.0f}%"

@@ -131,7 +131,7 @@ def _final_section(summary: ExperimentSummary, paper: PaperResults, assets: Path
         cells = []
         for method in methods:
             aggregate = method.final(key)
-            cells.append(f"{aggregate.text()} ({aggregate.n} seeds)" if aggregate else "-")
+            cells.append(f"{aggregate.text()} ({aggregate.seeds()})" if aggregate else "-")
             if aggregate:
                 number = paper_cell(paper, summary, method)[1] if key == summary.metric else None
                 csv_rows.append(_csv_row(summary, method, key, aggregate, number))
@@ -337,7 +337,7 @@ def _factoredness_section(summary: ExperimentSummary, paper: PaperResults, asset
     rows, histograms, means = [], {}, {}
     for method, aggregate in measured:
         text, _ = paper_cell(paper, summary, method, tables=("factoredness",))
-        rows.append([method.label, f"{aggregate.text(2)} ({aggregate.n} seeds)", text])
+        rows.append([method.label, f"{aggregate.text(2)} ({aggregate.seeds()})", text])
         histograms[method.label], means[method.label] = method.histogram(), aggregate.mean
     figure = plots.factoredness_plot(
         histograms, means, assets / "factoredness.png", f"{summary.row}: cubes per subgoal"

@@ -76,6 +76,10 @@ class Aggregate:
         cell = f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
         return f"{cell} [{self.low:.{digits}f}, {self.high:.{digits}f}]" if interval and self.n > 1 else cell
 
+    def seeds(self) -> str:
+        """How many seeds the cell summarises, for a table: "1 seed", "3 seeds"."""
+        return f"{self.n} seed" if self.n == 1 else f"{self.n} seeds"
+
 
 def common_steps(curves: Sequence[dict[int, float]]) -> list[int]:
     """Update counts at which every seed was evaluated."""
