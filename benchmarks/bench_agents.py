@@ -28,9 +28,9 @@ from hecrl_agents.normalizer import ObsNormalizer
 SHAPE, ACTIONS, BATCH = (4, 13), 5, 512
 
 
-def batch(rng: np.random.Generator, size: int = BATCH) -> dict:
+def batch(rng: np.random.Generator, size: int = BATCH, shape: tuple[int, ...] = SHAPE) -> dict:
     def obs():
-        return rng.normal(size=(size, *SHAPE)).astype(np.float32)
+        return rng.normal(size=(size, *shape)).astype(np.float32)
 
     return {
         "observations": obs(),

@@ -13,6 +13,8 @@ inputs): 640 ms per EC-SGIQL update (V 120, Q 180, pi 120, diffuser 330), 360 ms
 
     uv run python benchmarks/bench_ec_agents.py            # records the run (benchmarks/report.py)
     uv run python benchmarks/bench_ec_agents.py --quick    # fewer repetitions, prints only
+    uv run python benchmarks/bench_ec_agents.py --entities dlp --precisions float32 --threads 1
+        # the pixel presets' DLP particles (2 views x 10), float32 eager and compiled, as a sweep job
 """
 
 from __future__ import annotations
@@ -23,17 +25,24 @@ import time
 import bench_agents
 import numpy as np
 import torch
-from bench_agents import ACTIONS, BATCH, SHAPE, batch, flops, matmul_rate  # the same batches, limits
+from bench_agents import ACTIONS, BATCH, batch, flops, matmul_rate  # the same batches, limits
 from report import append_section, machine_info  # benchmarks/report.py
 
 from hecrl_agents.compiled import compile_agent
 from hecrl_agents.ec_agents import ECIQL, ECSGIQL, SGIQLConfig
+from hecrl_agents.eit import EITConfig
 from hecrl_agents.iql import IQLConfig
 from hecrl_agents.malloc import tune_malloc
 from hecrl_agents.normalizer import ObsNormalizer
 
 SAMPLES = 256
 REFERENCE_MS = {"EC-IQL update": 360, "EC-SGIQL update": 640, "subgoal selection": 650}
+# The entity layouts: PPP-Cube-3 states (the agent and 3 cubes, 13 features), and DLP particles of two
+# views as the pixel presets train on them (10 particles a view, 14 features, particle_split).
+ENTITIES = {
+    "state": ((4, 13), EITConfig()),
+    "dlp": ((20, 14), EITConfig(views=2, particle_split=True)),
+}
 
 
 def interleaved(fns: dict, reps: int, warmup: int = 2) -> dict[str, float]:
@@ -50,10 +59,11 @@ def interleaved(fns: dict, reps: int, warmup: int = 2) -> dict[str, float]:
     return {name: sorted(v)[len(v) // 2] for name, v in times.items()}
 
 
-def make(cls, precision: str, **sgiql):
-    normalizer = ObsNormalizer(np.zeros(SHAPE[-1]), np.ones(SHAPE[-1]))
+def make(cls, precision: str, entities: str = "state", **sgiql):
+    shape, eit = ENTITIES[entities]
+    normalizer = ObsNormalizer(np.zeros(shape[-1]), np.ones(shape[-1]))
     kwargs = {"sgiql": SGIQLConfig(**sgiql)} if cls is ECSGIQL else {}
-    return cls(SHAPE, ACTIONS, normalizer, IQLConfig(precision=precision), **kwargs)
+    return cls(shape, ACTIONS, normalizer, IQLConfig(precision=precision), eit=eit, **kwargs)
 
 
 def main() -> None:
@@ -64,16 +74,27 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="3 repetitions, eager only, print only")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the targets: 2)")
     parser.add_argument("--clock", choices=bench_agents.CLOCKS, default="wall", help="cpu: CPU time")
+    parser.add_argument(
+        "--entities", choices=sorted(ENTITIES), default="state", help="dlp: two views of 10 DLP particles"
+    )
+    parser.add_argument(
+        "--precisions",
+        nargs="+",
+        choices=("float32", "bfloat16"),
+        default=["float32", "bfloat16"],
+        help="eager rows; the last one is also timed compiled (without --quick)",
+    )
     args = parser.parse_args()
+    shape = ENTITIES[args.entities][0]
     bench_agents.set_clock(args.clock, args.threads)
     torch.set_num_threads(args.threads)
     tuned = tune_malloc()
     reps = 3 if args.quick else args.reps
     rng = np.random.default_rng(0)
-    batches = [batch(rng) for _ in range(4)]
+    batches = [batch(rng, shape=shape) for _ in range(4)]
     rates = {"float32": matmul_rate(torch.float32), "bfloat16": matmul_rate(torch.bfloat16)}
     print({k: f"{v / 1e9:.0f} GFLOP/s" for k, v in rates.items()})
-    obs = rng.normal(size=(1, *SHAPE)).astype(np.float32)
+    obs = rng.normal(size=(1, *shape)).astype(np.float32)
 
     rows = []
     cases = {
@@ -83,13 +104,11 @@ def main() -> None:
         "subgoal selection": (ECSGIQL, {"num_samples": SAMPLES}, "select"),
     }
     for name, (cls, sgiql, kind) in cases.items():
-        variants = {
-            "float32 eager": make(cls, "float32", **sgiql),
-            "bfloat16 eager": make(cls, "bfloat16", **sgiql),
-        }
+        variants = {f"{p} eager": make(cls, p, args.entities, **sgiql) for p in args.precisions}
+        compiled = f"{args.precisions[-1]} compiled"
         if not args.quick:
-            variants["bfloat16 compiled"] = make(cls, "bfloat16", **sgiql)
-            compile_agent(variants["bfloat16 compiled"])
+            variants[compiled] = make(cls, args.precisions[-1], args.entities, **sgiql)
+            compile_agent(variants[compiled])
         works = {}
         for label, agent in variants.items():
             if kind == "update":
@@ -109,12 +128,13 @@ def main() -> None:
             work()
         print(f"{name}: first calls {time.perf_counter() - t0:.0f} s", flush=True)
         seconds = interleaved(works, reps)
-        counts = {p: flops(works[f"{p} eager"]) for p in ("float32", "bfloat16")}  # the same work compiled
+        counts = {p: flops(works[f"{p} eager"]) for p in args.precisions}  # the same work compiled
         for label in variants:
             precision = label.split()[0]
             count = counts[precision]
             limit = count / rates[precision]
-            reference = REFERENCE_MS.get(name) if args.threads == 2 else None  # quoted at 2 threads
+            quoted = args.threads == 2 and args.entities == "state"  # the quotes: 2 threads, states
+            reference = REFERENCE_MS.get(name) if quoted else None
             ms = seconds[label] * 1e3
             rows.append((name, label, ms, count / 1e9, limit * 1e3, seconds[label] / limit, reference))
             print(
@@ -122,9 +142,9 @@ def main() -> None:
                 f"limit {limit * 1e3:6.1f} ms  ({seconds[label] / limit:.1f}x)",
                 flush=True,
             )
-        base = seconds["bfloat16 eager"]
-        if "bfloat16 compiled" in seconds:
-            print(f"{name}: compiled / eager bf16 speed-up {base / seconds['bfloat16 compiled']:.2f}x")
+        if compiled in seconds:
+            speedup = seconds[f"{args.precisions[-1]} eager"] / seconds[compiled]
+            print(f"{name}: compiled / eager {args.precisions[-1]} speed-up {speedup:.2f}x")
 
     table = [
         "| figure | precision, mode | ms | GFLOP | ms at the matmul limit | / limit | reference ms (quoted) "
@@ -142,8 +162,8 @@ def main() -> None:
     print(text)
     if not args.quick:
         extra = (
-            f"batch {BATCH}, entities {SHAPE}, {ACTIONS}-D actions, N = {SAMPLES} candidates, "
-            f"10 denoising steps; medians of {reps} interleaved repetitions; "
+            f"batch {BATCH}, entities {shape} ({args.entities}), {ACTIONS}-D actions, "
+            f"N = {SAMPLES} candidates, 10 denoising steps; medians of {reps} interleaved repetitions; "
             f"{torch.get_num_threads()} torch threads; {args.clock} clock",
             "compiled = hecrl_agents.compiled.compile_agent (torch.compile of the losses / the selection's "
             "networks; compile time excluded here, see bench_compile.py)",
@@ -154,7 +174,8 @@ def main() -> None:
             "the reference figures are quoted by the issue (the paper's code, eager, this CPU), not "
             "measured here",
         )
-        append_section("bench_ec_agents.py", machine_info(("torch", "numpy")), text, extra)
+        section = "bench_ec_agents.py" + ("" if args.entities == "state" else f" --entities {args.entities}")
+        append_section(section, machine_info(("torch", "numpy")), text, extra)
 
 
 if __name__ == "__main__":
