@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hecrl_agents.experiments.stats import common_steps
+from hecrl_agents.experiments.stats import common_steps, seeds_text
 
 
 def _pyplot():
@@ -47,8 +47,9 @@ def curve_plot(series: dict[str, list[dict[int, float]]], path: Path, ylabel: st
         for curve in curves:  # each seed to its own last evaluation, beyond the steps all seeds share
             own = sorted(curve)
             ax.plot(own, [curve[s] for s in own], color=color, alpha=0.35, linewidth=0.8)
-        seeds = "1 seed" if len(curves) == 1 else f"{len(curves)} seeds"
-        ax.plot(steps, mean, color=color, marker="o", markersize=3, label=f"{label} ({seeds})")
+        ax.plot(
+            steps, mean, color=color, marker="o", markersize=3, label=f"{label} ({seeds_text(len(curves))})"
+        )
         if len(curves) > 1:
             ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
     ax.set_xlabel("gradient updates")

@@ -53,6 +53,11 @@ def stratified_bootstrap(
     return float(low), float(high)
 
 
+def seeds_text(n: int) -> str:
+    """A seed count for tables and legends: "1 seed", "3 seeds"."""
+    return "1 seed" if n == 1 else f"{n} seeds"
+
+
 @dataclass
 class Aggregate:
     """One table cell: seeds' values summarised."""
@@ -77,8 +82,8 @@ class Aggregate:
         return f"{cell} [{self.low:.{digits}f}, {self.high:.{digits}f}]" if interval and self.n > 1 else cell
 
     def seeds(self) -> str:
-        """How many seeds the cell summarises, for a table: "1 seed", "3 seeds"."""
-        return f"{self.n} seed" if self.n == 1 else f"{self.n} seeds"
+        """How many seeds the cell summarises: "1 seed", "3 seeds"."""
+        return seeds_text(self.n)
 
 
 def common_steps(curves: Sequence[dict[int, float]]) -> list[int]:
