@@ -1,6 +1,8 @@
 """Pixels -> encoder -> latent dataset -> agents, and the same encoding online (hecrl_agents.encoders)."""
 
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -330,6 +332,35 @@ def test_encoder_training_resumes_exactly(kind, pixels, tmp_path):
         ConfigError, match=rf"holds {SIZE}x{SIZE} images; the {kind} config has image_size=128"
     ):
         EncoderTrainer(*build_encoder_config(None, [f"model={kind}", f"dataset={pixels.root}"]))
+
+
+def test_a_sigterm_saves_the_encoder_update_it_stopped_after_and_the_run_resumes_exactly(pixels, tmp_path):
+    """A DLP run of hours stopped at a session's end keeps every update, not only those up to the last
+    periodic checkpoint (here never: checkpoint_every is past the run)."""
+    model_keys = [
+        f"vqvae.{k}={','.join(map(str, v)) if isinstance(v, list) else v}" for k, v in TINY["vqvae"].items()
+    ]
+    base = ["model=vqvae", f"dataset={pixels.root}", *TINY_TRAIN, *model_keys, "checkpoint_every=100"]
+    straight = EncoderTrainer(*build_encoder_config(None, [*base, f"out={tmp_path / 'a'}"]))
+    straight.run()
+    stopped = EncoderTrainer(*build_encoder_config(None, [*base, f"out={tmp_path / 'b'}"]))
+    update = stopped.update
+
+    def update_then_get_a_sigterm(batch):
+        terms = update(batch)
+        if stopped.step == 1:  # the second update: the signal arrives while it runs
+            os.kill(os.getpid(), signal.SIGTERM)
+        return terms
+
+    stopped.update = update_then_get_a_sigterm
+    with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+        stopped.run()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone after the run
+    assert torch.load(tmp_path / "b" / "checkpoints" / "latest.pt", weights_only=False)["step"] == 2
+    resumed = EncoderTrainer(*build_encoder_config(None, [*base, f"out={tmp_path / 'b'}"]))
+    resumed.run()
+    a, b = straight.model.state_dict(), resumed.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 @pytest.mark.slow

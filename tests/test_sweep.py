@@ -173,7 +173,7 @@ def crash_before_saving(monkeypatch, step: int):
 
 def test_a_stopped_run_leaves_its_curve_so_far_and_the_report_says_so(tmp_path, shared_data, monkeypatch):
     """A run killed after its second evaluation (before that checkpoint is saved) has a result with
-    done: false, its two evaluations and the updates done; the page says it is in progress; the sweep
+    done: false, its two evaluations and the updates done; the page says it is unfinished; the sweep
     then resumes it from the first checkpoint and finishes it."""
     crash_before_saving(monkeypatch, step=20)
     experiment = tiny(tmp_path, updates=30)
@@ -186,8 +186,8 @@ def test_a_stopped_run_leaves_its_curve_so_far_and_the_report_says_so(tmp_path, 
     assert partial["final"] == partial["evaluations"][-1]
     write_report(ReportConfig(paths=[str(tmp_path / "results")], pages_dir=str(tmp_path / "pages")))
     page = (tmp_path / "pages/tiny.md").read_text()
-    assert "**In progress**" in page and "GCIQL: seed 0 at 20 of 30 updates" in page
-    assert "| 20 (in progress) |" in page
+    assert "**Unfinished**" in page and "GCIQL: seed 0 at 20 of 30 updates" in page
+    assert "| 20 (unfinished) |" in page
     assert "## Offline probes" not in page  # the tiny recipe has no validation episodes
     # with probes in the evaluations (datasets with validation episodes), the page tabulates them
     for k, evaluation in enumerate(partial["evaluations"]):

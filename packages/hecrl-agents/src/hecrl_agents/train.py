@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import signal
-import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,6 +33,7 @@ from hecrl_agents.ec_diffuser import ECDiffuser, window_limits
 from hecrl_agents.evaluate import evaluate
 from hecrl_agents.iql import GCIQL, HIQL, TEST_TIME_IQL
 from hecrl_agents.normalizer import ObsNormalizer
+from hecrl_agents.stop_signals import handle_stop_signals, signal_name
 from hecrl_data.dataset import Dataset
 from hecrl_data.sampler import GoalConditionedSampler, SamplerConfig
 from hecrl_data.stats import dataset_stats
@@ -286,7 +285,7 @@ class Trainer:
                     self.step += 1
                     self._in_update = False
                     if self._stop_signal is not None:
-                        raise KeyboardInterrupt(signal.Signals(self._stop_signal).name)
+                        raise KeyboardInterrupt(signal_name(self._stop_signal))
                     bar.update(1)
                     if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                         for key, value in metrics.items():
@@ -342,24 +341,14 @@ class Trainer:
         once (it is redone on resume). A SIGINT the process was started ignoring (a background job) stays
         ignored. Only the main thread can take signals; elsewhere nothing changes."""
         self._stop_signal, self._in_update = None, False
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
 
         def stop(signum, frame):
             self._stop_signal = signum
             if not self._in_update:
-                raise KeyboardInterrupt(signal.Signals(signum).name)
+                raise KeyboardInterrupt(signal_name(signum))
 
-        wanted = [signal.SIGTERM]
-        if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
-            wanted.append(signal.SIGINT)
-        before = {signum: signal.signal(signum, stop) for signum in wanted}
-        try:
+        with handle_stop_signals(stop):
             yield
-        finally:
-            for signum, handler in before.items():
-                signal.signal(signum, handler)
 
     @property
     def can_act(self) -> bool:

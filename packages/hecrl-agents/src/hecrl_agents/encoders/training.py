@@ -4,7 +4,8 @@ The run directory holds ``config.json``, ``checkpoints/{latest,best}.pt`` (best 
 loss), ``losses.csv`` and ``tensorboard/`` (every loss term), and ``images/step_<n>.png``
 (input | reconstruction | particle positions). Running the same command again resumes from
 ``latest.pt``: model, optimiser, step, image-stream position and the torch random state, so the
-resumed run makes the same updates as an uninterrupted one.
+resumed run makes the same updates as an uninterrupted one. SIGTERM or Ctrl-C stops it after the update
+in progress with ``latest.pt`` saved there.
 
 Randomness: the model is initialised inside ``torch.random.fork_rng`` seeded from the config, DLP's
 sampling noise comes from an explicit ``torch.Generator`` (saved in checkpoints), and the loop runs
@@ -36,6 +37,7 @@ from hecrl_agents.encoders.base import (
 from hecrl_agents.encoders.config import EncoderTrainConfig
 from hecrl_agents.encoders.frames import ImageStream, fixed_images
 from hecrl_agents.encoders.visualise import reconstruction_sheet, write_png
+from hecrl_agents.stop_signals import handle_stop_signals, signal_name
 from hecrl_data.dataset import Dataset
 
 # May change when a run resumes (they do not change the updates).
@@ -250,41 +252,51 @@ class EncoderTrainer:
             dynamic_ncols=True,
         )
         started, start_step = time.perf_counter(), self.step
-        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
-            torch.set_rng_state(self._rng_state)
-            if self.device.type == "cuda":
-                torch.cuda.manual_seed(cfg.seed + self.step)
-            while self.step < cfg.steps:
-                terms = self.update(self.stream.next_batch())
-                self.step += 1
-                self._rng_state = torch.get_rng_state()
-                bar.update(1)
-                last = self.step == cfg.steps
-                if self.step % cfg.log_every == 0 or last:
-                    rate = (self.step - start_step) / (time.perf_counter() - started)
-                    terms["images_per_second"] = rate * cfg.batch_size
-                    for key, value in terms.items():
-                        writer.add_scalar(f"train/{key}", value, self.step)
-                    log.write({"step": self.step, "split": "train", **terms})
-                    bar.set_postfix(loss=f"{terms['loss']:.4g}")
-                if self.step % cfg.val_every == 0 or last:
-                    val = self.validate()
-                    if val is not None:
-                        for key, value in self.last_val.items():
-                            writer.add_scalar(f"val/{key}", value, self.step)
-                        log.write({"step": self.step, "split": "val", **self.last_val})
-                        self.history.append({"step": self.step, "val_loss": val})
-                        if val < self.best_val:
-                            self.best_val = val
-                            self.save("best")
-                if self.step % cfg.image_every == 0 or last:
-                    self.write_images()
-                if self.step % cfg.checkpoint_every == 0 or last:
-                    self.save("latest")
-        bar.close()
-        writer.close()
-        log.close()
-        self.stream.close()
+        stop: list[int] = []  # a SIGTERM or Ctrl-C: stop after the update in progress, saved
+        try:
+            with (
+                handle_stop_signals(lambda signum, frame: stop.append(signum)),
+                torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []),
+            ):
+                torch.set_rng_state(self._rng_state)
+                if self.device.type == "cuda":
+                    torch.cuda.manual_seed(cfg.seed + self.step)
+                while self.step < cfg.steps:
+                    terms = self.update(self.stream.next_batch())
+                    self.step += 1
+                    self._rng_state = torch.get_rng_state()
+                    bar.update(1)
+                    last = self.step == cfg.steps
+                    if self.step % cfg.log_every == 0 or last:
+                        rate = (self.step - start_step) / (time.perf_counter() - started)
+                        terms["images_per_second"] = rate * cfg.batch_size
+                        for key, value in terms.items():
+                            writer.add_scalar(f"train/{key}", value, self.step)
+                        log.write({"step": self.step, "split": "train", **terms})
+                        bar.set_postfix(loss=f"{terms['loss']:.4g}")
+                    if self.step % cfg.val_every == 0 or last:
+                        val = self.validate()
+                        if val is not None:
+                            for key, value in self.last_val.items():
+                                writer.add_scalar(f"val/{key}", value, self.step)
+                            log.write({"step": self.step, "split": "val", **self.last_val})
+                            self.history.append({"step": self.step, "val_loss": val})
+                            if val < self.best_val:
+                                self.best_val = val
+                                self.save("best")
+                    if self.step % cfg.image_every == 0 or last:
+                        self.write_images()
+                    if self.step % cfg.checkpoint_every == 0 or last:
+                        self.save("latest")
+                    if stop and self.step < cfg.steps:
+                        self.save("latest")  # nothing lost: the same command resumes from this update
+                        bar.write(f"stopped at update {self.step}: saved {self.checkpoint_path('latest')}")
+                        raise KeyboardInterrupt(signal_name(stop[0]))
+        finally:
+            bar.close()
+            writer.close()
+            log.close()
+            self.stream.close()
         return {"step": self.step, "best_val_loss": self.best_val, "run": str(self.out)}
 
 

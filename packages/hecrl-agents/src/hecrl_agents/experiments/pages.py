@@ -9,7 +9,7 @@ CSVs (``final.csv``, ``curve.csv``, ...) hold the same numbers.
 Videos live in the runs directory, outside git. The final video of one finished seed per method is
 copied beside the page (``<assets>/videos/``, at most ``VIDEO_LIMIT`` bytes, written once: a finished
 run's video never changes), so the committed page links a video that a fresh clone has too; videos of
-runs still in progress are linked where they are, for this machine only.
+runs still unfinished are linked where they are, for this machine only.
 """
 
 from __future__ import annotations
@@ -166,8 +166,10 @@ def progress_note(methods: list[MethodSummary]) -> str:
     if not unfinished:
         return ""
     return (
-        "\n**In progress** (stopped before their last update; `hecrl-sweep` resumes them, and these numbers "
-        "are at their last evaluation): " + "; ".join(unfinished) + ".\n"
+        "\n**Unfinished** (stopped before their last update, numbers at their last evaluation; `hecrl-sweep` "
+        "resumes them on the machine that holds their checkpoints, `--rerun` starts them again elsewhere): "
+        + "; ".join(unfinished)
+        + ".\n"
     )
 
 
@@ -202,7 +204,7 @@ def budget_row(method: MethodSummary) -> list:
     b = method.budget()
     updates = f"{b['updates']:,}" + (f" (checkpoints of {b['variant_of']})" if b["variant_of"] else "")
     if method.unfinished:
-        updates += " (in progress)"
+        updates += " (unfinished)"
     rate = f"{b['updates_per_second']:.1f}" if b["updates_per_second"] else "-"
     paper = f"{b['paper_updates']:,}: {minutes(b['paper_seconds'])}" if b["paper_seconds"] else "-"
     return [
