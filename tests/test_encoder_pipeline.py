@@ -357,6 +357,7 @@ def test_a_sigterm_saves_the_encoder_update_it_stopped_after_and_the_run_resumes
         stopped.run()
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone after the run
     assert torch.load(tmp_path / "b" / "checkpoints" / "latest.pt", weights_only=False)["step"] == 2
+    assert (tmp_path / "b" / "images" / "step_00000002.png").is_file()
     resumed = EncoderTrainer(*build_encoder_config(None, [*base, f"out={tmp_path / 'b'}"]))
     resumed.run()
     a, b = straight.model.state_dict(), resumed.model.state_dict()

@@ -5,7 +5,7 @@ loss), ``losses.csv`` and ``tensorboard/`` (every loss term), and ``images/step_
 (input | reconstruction | particle positions). Running the same command again resumes from
 ``latest.pt``: model, optimiser, step, image-stream position and the torch random state, so the
 resumed run makes the same updates as an uninterrupted one. SIGTERM or Ctrl-C stops it after the update
-in progress with ``latest.pt`` saved there.
+in progress with ``latest.pt`` and a reconstruction PNG written there.
 
 Randomness: the model is initialised inside ``torch.random.fork_rng`` seeded from the config, DLP's
 sampling noise comes from an explicit ``torch.Generator`` (saved in checkpoints), and the loop runs
@@ -289,6 +289,7 @@ class EncoderTrainer:
                     if self.step % cfg.checkpoint_every == 0 or last:
                         self.save("latest")
                     if stop and self.step < cfg.steps:
+                        self.write_images()  # what the model looks like where it stopped
                         self.save("latest")  # nothing lost: the same command resumes from this update
                         bar.write(f"stopped at update {self.step}: saved {self.checkpoint_path('latest')}")
                         raise KeyboardInterrupt(signal_name(stop[0]))
