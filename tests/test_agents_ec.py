@@ -69,6 +69,21 @@ def test_q_starts_constant_and_its_gates_get_gradients():
     assert encoder.self1.modulation.weight.grad.abs().sum() > 0
 
 
+def test_open_critic_init_starts_q_as_a_function_of_state_and_goal():
+    """``eit.critic_init=open`` (a diagnosis switch): Q's blocks start as plain blocks, not the identity."""
+    config = EITConfig(embed_dim=32, heads=4, hidden_dim=64, critic_init="open")
+    _, _, critic, _ = _networks(config)
+    s, g, a = torch.randn(6, 3, 7), torch.randn(6, 3, 7), torch.rand(6, 3)
+    q = critic(s, a, g)
+    assert not torch.allclose(q, q[:, :1].expand_as(q)), "s and g reach Q at initialisation"
+    torch.testing.assert_close(critic(s, torch.rand(6, 3), g), q)  # the action does not, yet
+    q.sum().backward()
+    encoder = critic.critics[0].encoder
+    for block in (encoder.self1, encoder.cross, encoder.self2, encoder.aggregate):
+        assert block.mlp[0].weight.grad.abs().sum() > 0
+        assert block.modulation.weight.grad.abs().sum() > 0  # the action's weights learn from update 1
+
+
 def test_cosine_schedule_matches_the_spec_table():
     sch = CosineSchedule(10)
     betas = [0.0279, 0.0755, 0.1244, 0.1772, 0.2373, 0.3099, 0.4040, 0.5370, 0.7438, 0.999]

@@ -67,6 +67,7 @@ def test_the_probes_read_an_oracle_correctly(tmp_path):
     good = probe(Oracle(policy_action=1.0), pairs)
     assert good["value_rank"] == pytest.approx(1.0)
     assert good["value_rank_far"] == pytest.approx(1.0)
+    assert good["q_rank_far"] == pytest.approx(1.0)  # Q1 at the data action orders far goals too
     assert good["bc_mse"] == pytest.approx(0.0)
     assert good["q_data_minus_random"] > 0.5  # random actions in [-1, 1] lose to the data's +1
     assert good["q_policy_minus_data"] == pytest.approx(0.0)
@@ -108,11 +109,13 @@ def test_the_probes_run_on_the_agents(tmp_path, agent_class):
     result = probe(agent, pairs)
     assert result["pairs"] == 16
     for key, value in result.items():
-        if key not in ("value_rank", "value_rank_far"):  # rank of a near-constant untrained V may be nan
+        if key not in ("value_rank", "value_rank_far", "q_rank_far"):  # near-constant V or Q: maybe nan
             assert np.isfinite(value), key
     if agent_class is ECIQL:
         assert result["q_action_grad"] == 0.0
+        assert np.isnan(result["q_rank_far"]), "an untrained EIT critic is constant: it ranks nothing"
     else:
+        assert np.isfinite(result["q_rank_far"])
         assert result["q_action_grad"] > 0.0
 
 

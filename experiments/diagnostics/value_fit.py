@@ -20,6 +20,11 @@ per-update learning speed, not the IQL losses, the relabelling or the normalisat
         --seed 0|1 --out results/diagnostics/value-fit-ppp-cube-3.csv \
         --plot docs/results/diagnostics/value-fit-ppp-cube-3.png
 
+``--network critic`` fits the twin critics instead, Q(s_i, a_i, g) at the data's own action (the same
+target: the data's return from there), to see whether EC-IQL's AdaLN critic, whose blocks start as the
+identity (so Q starts constant in s, a and g), is what holds its V back inside IQL, where V regresses
+on the target critics.
+
 Writes ``results/diagnostics/value-fit.csv`` (one row per method, learning rate and score; rows of
 other settings are kept) and ``docs/results/diagnostics/value-fit.png`` (``--plot-only`` redraws it).
 """
@@ -49,13 +54,24 @@ def hindsight_value(steps: np.ndarray, discount: float) -> np.ndarray:
     return -(1.0 - discount ** steps.astype(np.float64)) / (1.0 - discount)
 
 
-def evaluate(agent, pairs: ProbePairs, targets: np.ndarray, chunk: int = 2048) -> dict[str, float]:
+def predict(agent, network: str, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """V(s, g), or both critics' Q_k(s, a, g) with shape (2, B)."""
+    with agent.autocast():
+        return (agent.value(s, g) if network == "value" else agent.critic(s, a, g)).float()
+
+
+def evaluate(
+    agent, network: str, pairs: ProbePairs, targets: np.ndarray, chunk: int = 2048
+) -> dict[str, float]:
+    """Held-out scores of V, or of Q_1 at the data's action (the probes' ``q_data``)."""
     values = []
     for start in range(0, len(targets), chunk):
         rows = slice(start, start + chunk)
         s, g = agent.prepare(pairs.observations[rows]), agent.prepare(pairs.goals[rows])
-        with torch.no_grad(), agent.autocast():
-            values.append(agent.value(s, g).float())
+        a = torch.as_tensor(pairs.actions[rows], dtype=torch.float32)
+        with torch.no_grad():
+            out = predict(agent, network, s, a, g)
+        values.append(out if network == "value" else out[0])
     v = torch.cat(values).numpy().astype(np.float64)
     far = pairs.steps_to_goal > 1
     return {
@@ -70,34 +86,37 @@ def fit(method: str, dataset: Dataset, train: ProbePairs, val: ProbePairs, args)
     torch.manual_seed(args.seed)
     agent = build_agent(config, dataset, torch.device("cpu"))
     lr = args.lr if args.lr is not None else config.iql.lr
-    optimiser = torch.optim.Adam(agent.value.parameters(), lr=lr)
+    network = agent.value if args.network == "value" else agent.critic
+    optimiser = torch.optim.Adam(network.parameters(), lr=lr)
     discount = config.iql.discount
     y_train = torch.as_tensor(hindsight_value(train.steps_to_goal, discount), dtype=torch.float32)
     y_val = hindsight_value(val.steps_to_goal, discount)
     s_all, g_all = agent.prepare(train.observations), agent.prepare(train.goals)
+    a_all = torch.as_tensor(train.actions, dtype=torch.float32)
+    name = method if args.network == "value" else f"{method} Q"
     rng = np.random.default_rng(args.seed)
     rows, clock, running = [], 0.0, []
 
     def score(update: int) -> None:
-        row = {"method": method, "lr": lr, "seed": args.seed, "update": update, "seconds": round(clock, 1)}
-        row.update(evaluate(agent, val, y_val))
+        row = {"method": name, "lr": lr, "seed": args.seed, "update": update, "seconds": round(clock, 1)}
+        row.update(evaluate(agent, args.network, val, y_val))
         row["train_mse"] = float(np.mean(running)) if running else float("nan")
         running.clear()
         rows.append(row)
 
     score(0)
-    for update in tqdm(range(1, args.updates + 1), desc=f"value fit {method}", unit="update"):
+    for update in tqdm(range(1, args.updates + 1), desc=f"{args.network} fit {name}", unit="update"):
         start = time.perf_counter()
         idx = torch.as_tensor(rng.integers(0, len(y_train), size=args.batch_size))
-        with agent.autocast():
-            v = agent.value(s_all[idx], g_all[idx]).float()
-        loss = (v - y_train[idx]).square().mean()
+        out = predict(agent, args.network, s_all[idx], a_all[idx], g_all[idx])
+        # the critics' loss sums the two MSEs (spec/agents.md 1.3 b); report the per-critic mean
+        loss = (out - y_train[idx]).square().mean(-1).sum()
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(agent.value.parameters(), config.iql.grad_clip)
+        torch.nn.utils.clip_grad_norm_(network.parameters(), config.iql.grad_clip)
         optimiser.step()
         clock += time.perf_counter() - start
-        running.append(loss.item())
+        running.append(loss.item() / (1 if args.network == "value" else 2))
         if update % args.every == 0:
             score(update)
     return rows
@@ -134,11 +153,12 @@ def plot(rows: list[dict], path: Path, env: str = "") -> None:
             color=line.get_color(),
             label=f"{label}, training batches",
         )
-    axes[0].set(xlabel="updates (V alone, regression)", ylabel="held-out rank, far pairs", ylim=(0, 1))
-    axes[1].set(xlabel="updates (V alone, regression)", ylabel="MSE to V* (solid: held-out)", yscale="log")
+    xlabel = "updates (one network alone, regression)"
+    axes[0].set(xlabel=xlabel, ylabel="held-out rank, far pairs", ylim=(0, 1))
+    axes[1].set(xlabel=xlabel, ylabel="MSE to V* (solid: held-out)", yscale="log")
     axes[0].legend()
     axes[1].legend(fontsize=7)
-    title = "Value network fitted to the hindsight value of the data's own trajectory"
+    title = "V (or Q at the data's action) fitted to the hindsight value of the data's own trajectory"
     fig.suptitle(f"{title} ({env})" if env else title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -151,6 +171,12 @@ def main() -> None:
     parser.add_argument("--methods", default="gciql,ec-iql", help="comma-separated: gciql, ec-iql")
     parser.add_argument("--updates", type=int, default=3000)
     parser.add_argument("--every", type=int, default=250)
+    parser.add_argument(
+        "--network",
+        choices=("value", "critic"),
+        default="value",
+        help="fit V(s, g), or the twin critics Q(s, a, g) at the data's action (rows named 'METHOD Q')",
+    )
     parser.add_argument("--batch-size", type=int, default=512)
     parser.add_argument("--lr", type=float, default=None, help="default: the preset's (3e-4)")
     parser.add_argument("--seed", type=int, default=0)

@@ -7,6 +7,8 @@ of the dataset alone (no env steps but the success test):
   first holds (g = frame j > i of the same episode). A value function that has learnt the task orders
   states by how far they are from the goal: close to 1 is good, 0 is noise.
 - ``value_rank_far``: the same on the pairs whose goal does not already hold at s_{i+1}.
+- ``q_rank_far``: ``value_rank_far`` for Q1(s_i, a_i, g) at the data's action: V regresses on the
+  target critics, so a critic that orders far goals late holds V back.
 - ``bc_mse``: the actor's squared error to the data action (policy goals: a uniform future frame), as
   the training's ``actor/bc_mse`` but on unseen episodes.
 - ``q_data_minus_random``: Q1(s, a_data, g) - Q1(s, a_uniform, g). The data action moves toward the
@@ -108,6 +110,7 @@ def probe(agent, pairs: ProbePairs, seed: int = 0, chunk: int = 1024) -> dict[st
         "value_rank": _spearman(got["v"], -steps),
         "value_rank_far": _spearman(got["v"][far], -steps[far]),
         "value_mean": float(got["v"].mean()),
+        "q_rank_far": _spearman(got["q_data"][far], -steps[far]),
         "bc_mse": float(got["bc"].mean()),
         "q_data_minus_random": float((got["q_data"] - got["q_rand"]).mean()),
         "q_policy_minus_data": float((got["q_pi"] - got["q_data"]).mean()),

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -43,6 +44,11 @@ class EITConfig:
     """Camera views the entity tokens come from (2 for two-view DLP particles); learned view vectors."""
     particle_split: bool = False
     """Image particles: project the 6 explicit and the remaining visual features separately (d/2 each)."""
+    critic_init: Literal["zero", "open"] = "zero"
+    """Q's AdaLN at initialisation. zero (the reference): every modulation is zero, so each block is the
+    identity and Q(s, a, g) starts constant. open: the gates' biases start at 1, so Q's blocks start as
+    V's plain pre-norm blocks (s and g reach Q from the first update); the action still enters through
+    zero-initialised weights. A diagnosis switch (docs/results.md), not the paper's setting."""
 
 
 def _init_block_linears(module: nn.Module) -> None:
@@ -115,7 +121,15 @@ class EITBlock(nn.Module):
     """Pre-norm transformer block over entity tokens: self- or cross-attention, then a 2-hidden-layer
     MLP; with ``adaln`` each residual branch is modulated by (shift, scale, gate) from a vector e."""
 
-    def __init__(self, dim: int, heads: int, hidden: int, cross: bool = False, adaln: bool = False):
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        hidden: int,
+        cross: bool = False,
+        adaln: bool = False,
+        open_gates: bool = False,
+    ):
         super().__init__()
         self.cross, self.adaln = cross, adaln
         self.norm1 = nn.LayerNorm(dim, eps=1e-6, elementwise_affine=not adaln)
@@ -127,9 +141,13 @@ class EITBlock(nn.Module):
         )
         self.modulation = nn.Linear(dim, 6 * dim) if adaln else None
         _init_block_linears(self)
-        if adaln:  # starts as the identity map
+        if adaln:  # starts as the identity map (open_gates: as a plain block)
             nn.init.zeros_(self.modulation.weight)
             nn.init.zeros_(self.modulation.bias)
+            if open_gates:
+                with torch.no_grad():
+                    self.modulation.bias[2 * dim : 3 * dim] = 1.0  # gate1
+                    self.modulation.bias[5 * dim :] = 1.0  # gate2
 
     def forward(
         self, x: torch.Tensor, context: torch.Tensor | None = None, cond: torch.Tensor | None = None
@@ -200,10 +218,12 @@ class EITEncoder(nn.Module):
         d, h, hidden = config.embed_dim, config.heads, config.hidden_dim
         self.adaln = adaln
         self.project = EntityProjection(feature_dim, config)
-        self.self1 = EITBlock(d, h, hidden, adaln=adaln)
-        self.cross = EITBlock(d, h, hidden, cross=True, adaln=adaln)
-        self.self2 = EITBlock(d, h, hidden, adaln=adaln)
-        self.aggregate = EITBlock(d, h, hidden, cross=True, adaln=adaln)
+        open_gates = config.critic_init == "open"
+        block = functools.partial(EITBlock, d, h, hidden, adaln=adaln, open_gates=open_gates)
+        self.self1 = block()
+        self.cross = block(cross=True)
+        self.self2 = block()
+        self.aggregate = block(cross=True)
         self.query = nn.Parameter(0.02 * torch.randn(1, 1, d))
         if adaln:
             self.final_norm = nn.LayerNorm(d, eps=1e-6, elementwise_affine=False)

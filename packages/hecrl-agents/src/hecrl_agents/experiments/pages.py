@@ -295,6 +295,7 @@ def _training_section(summary: ExperimentSummary, assets: Path, link) -> str:
 PROBES = {  # hecrl_agents.diagnostics, measured at every evaluation of the IQL-family agents
     "probe_value_rank": "V rank",
     "probe_value_rank_far": "V rank (far)",
+    "probe_q_rank_far": "Q rank (far)",
     "probe_bc_mse": "BC error",
     "probe_q_data_minus_random": "Q(data) - Q(random)",
     "probe_q_action_grad": "Q action gradient",
