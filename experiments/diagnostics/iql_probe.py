@@ -15,7 +15,8 @@ eit.critic_init=open``) compared with the reference.
         --updates 5000 --out results/diagnostics/iql-probe-ppp-cube-2.csv \\
         --plot docs/results/diagnostics/iql-probe-ppp-cube-2.png
 
-Rows of other labels in ``--out`` are kept (one row per label, seed and probe); the plot shows them all.
+Rows of other (label, seed) runs in ``--out`` are kept and the plot shows them all; runs at the same time
+should write separate files (concatenated afterwards, then ``--plot-only``), as the CSV is rewritten whole.
 """
 
 from __future__ import annotations
@@ -98,13 +99,16 @@ def plot(out: Path, path: Path, title: str) -> None:
     with out.open() as f:
         rows = list(csv.DictReader(f))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    labels = sorted({r["label"] for r in rows})
+    seeds = sorted({r["seed"] for r in rows})
     for key in sorted({(r["label"], r["seed"]) for r in rows}):
         mine = [r for r in rows if (r["label"], r["seed"]) == key]
         steps = [int(r["update"]) for r in mine]
-        label = key[0] if len({r["seed"] for r in rows}) == 1 else f"{key[0]} (seed {key[1]})"
+        label = key[0] if len(seeds) == 1 else f"{key[0]} (seed {key[1]})"
+        style = {"color": f"C{labels.index(key[0])}", "ls": ("-", "--", ":", "-.")[seeds.index(key[1]) % 4]}
         for ax, probe_key in zip(axes, ("value_rank_far", "q_rank_far"), strict=True):
             values = [float(r[probe_key]) if r[probe_key] not in ("", "nan") else float("nan") for r in mine]
-            ax.plot(steps, values, label=label)
+            ax.plot(steps, values, label=label, **style)
     axes[0].set(xlabel="updates (IQL)", ylabel="held-out rank, far pairs", title="V(s, g)", ylim=(0, 1))
     axes[1].set(xlabel="updates (IQL)", title="Q1(s, a_data, g)")
     axes[0].legend(fontsize=8)
