@@ -35,6 +35,7 @@ from hecrl_agents.diagnostics import probe, probe_pairs
 from hecrl_agents.train import Trainer
 
 PROBES = ["value_rank_far", "q_rank_far", "value_rank", "bc_mse", "q_action_grad"]
+LOSSES = {"value_loss": "value/loss", "critic_loss": "critic/loss"}  # CSV column: training metric
 FIELDS = ["label", "preset", "settings", "seed", "update", "seconds", *PROBES, "value_loss", "critic_loss"]
 
 
@@ -48,13 +49,13 @@ def run(args) -> list[dict]:
     if should_compile(config.compile, config.steps, config.agent):
         compile_agent(agent)
     pairs = probe_pairs(trainer.dataset, "val", pairs_per_episode=32, seed=0)  # the trainer's pairs
-    rows, clock, losses = [], 0.0, {"value_loss": [], "critic_loss": []}
+    rows, clock, losses = [], 0.0, {key: [] for key in LOSSES}
 
     def record(update: int) -> None:
         row = {"label": args.label, "preset": args.preset, "settings": " ".join(args.set)}
         row.update(seed=config.seed, update=update, seconds=round(clock, 1))
         got = probe(agent, pairs)
-        row.update({k: round(got[k], 4) for k in PROBES})
+        row.update({k: round(got[k], 4) if k in got else "" for k in PROBES})  # HIQL: V's probes only
         for key, values in losses.items():
             row[key] = round(sum(values) / len(values), 4) if values else ""
             values.clear()
@@ -66,8 +67,7 @@ def run(args) -> list[dict]:
         start = time.perf_counter()
         metrics = agent.update(trainer.sampler.sample())
         clock += time.perf_counter() - start
-        for key in losses:
-            name = {"value_loss": "value/loss", "critic_loss": "critic/loss"}[key]
+        for key, name in LOSSES.items():
             if name in metrics:
                 losses[key].append(float(metrics[name]))
         if update % args.every == 0:
