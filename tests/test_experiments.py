@@ -257,3 +257,16 @@ def test_a_finished_runs_video_is_published_beside_the_page_and_survives_without
         b"0" * (pages.VIDEO_LIMIT + 1)
     )
     assert pages.published_video(big, assets) is None  # too large for the repository: not copied
+
+
+def test_published_videos_are_not_gitignored_so_a_fresh_clone_has_them():
+    import shutil
+    import subprocess
+
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    published = "docs/results/cpu/ppp-cube-1-state/videos/gciql-seed_0-step_20000.mp4"
+    run_video = "runs/cpu/ppp-cube-1-state/gciql/seed_0/eval/step_20000/episode_000.mp4"
+    check = ["git", "-C", str(ROOT), "check-ignore", "-q"]
+    assert subprocess.run([*check, published]).returncode == 1  # 1: not ignored
+    assert subprocess.run([*check, run_video]).returncode == 0  # the runs directory stays out of git

@@ -17,6 +17,12 @@ eit.critic_init=open``) compared with the reference.
 
 Rows of other (label, seed) runs in ``--out`` are kept and the plot shows them all; runs at the same time
 should write separate files (concatenated afterwards, then ``--plot-only``), as the CSV is rewritten whole.
+
+``--critic-from PRESET`` / ``--value-from PRESET`` swap one network for another preset's (built for the same
+dataset and seed, with its own optimiser and, for the critic, its own target copy): EC-IQL with GCIQL's MLP
+critic, or GCIQL with EC-IQL's EIT critic, says which of the two networks holds V back inside IQL. Both
+agents normalise observations with the same per-element statistics, so only the layout differs (an MLP
+takes the flattened entity array, an EIT the (M, F) array); ``Reshaped`` adapts it.
 """
 
 from __future__ import annotations
@@ -32,11 +38,44 @@ from tqdm import tqdm
 from hecrl_agents.compiled import compile_agent, should_compile
 from hecrl_agents.config import build_config
 from hecrl_agents.diagnostics import probe, probe_pairs
-from hecrl_agents.train import Trainer
+from hecrl_agents.train import Trainer, build_agent
 
 PROBES = ["value_rank_far", "q_rank_far", "value_rank", "bc_mse", "q_action_grad"]
 LOSSES = {"value_loss": "value/loss", "critic_loss": "critic/loss"}  # CSV column: training metric
 FIELDS = ["label", "preset", "settings", "seed", "update", "seconds", *PROBES, "value_loss", "critic_loss"]
+
+
+class Reshaped(torch.nn.Module):
+    """A value or critic network given observations and goals in the layout it was built for."""
+
+    def __init__(self, net: torch.nn.Module, obs_shape: tuple[int, ...]):
+        super().__init__()
+        self.net, self.obs_shape = net, tuple(obs_shape)
+
+    def _obs(self, x: torch.Tensor) -> torch.Tensor:
+        return x.reshape(x.shape[0], *self.obs_shape)
+
+    def forward(self, s: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:  # (s, g) or (s, a, g)
+        return self.net(self._obs(s), *rest[:-1], self._obs(rest[-1]))
+
+    def q1(self, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return self.net.q1(self._obs(s), a, self._obs(g))
+
+
+def swap_networks(agent, trainer: Trainer, args, observations) -> None:
+    """Put another preset's value and/or critic network (and its optimiser) into ``agent``."""
+    for network, preset in (("value", args.value_from), ("critic", args.critic_from)):
+        if preset is None:
+            continue
+        overrides = [f"preset={preset}", f"dataset={args.dataset}", f"seed={args.seed}"]
+        donor_config = build_config(overrides=[*overrides, "out=runs/diagnostics/iql-probe"])
+        donor = build_agent(donor_config, trainer.dataset, torch.device("cpu"), store=trainer.sampler.store)
+        # the donor's per-sample input layout: (M * F,) for an MLP, (M, F) for an EIT
+        shape = tuple(donor.prepare(observations[:1]).shape[1:])
+        setattr(agent, network, Reshaped(getattr(donor, network), shape))
+        if network == "critic":
+            agent.target_critic = Reshaped(donor.target_critic, shape)
+        agent.optimizers[network] = donor.optimizers[network]
 
 
 def run(args) -> list[dict]:
@@ -46,13 +85,16 @@ def run(args) -> list[dict]:
     torch.manual_seed(config.seed)
     trainer = Trainer(config)
     agent = trainer.agent
+    pairs = probe_pairs(trainer.dataset, "val", pairs_per_episode=32, seed=0)  # the trainer's pairs
+    swap_networks(agent, trainer, args, pairs.observations)
     if should_compile(config.compile, config.steps, config.agent):
         compile_agent(agent)
-    pairs = probe_pairs(trainer.dataset, "val", pairs_per_episode=32, seed=0)  # the trainer's pairs
     rows, clock, losses = [], 0.0, {key: [] for key in LOSSES}
+    swaps = [f"{net}-from={p}" for net, p in (("value", args.value_from), ("critic", args.critic_from)) if p]
+    settings = " ".join([*args.set, *swaps])
 
     def record(update: int) -> None:
-        row = {"label": args.label, "preset": args.preset, "settings": " ".join(args.set)}
+        row = {"label": args.label, "preset": args.preset, "settings": settings}
         row.update(seed=config.seed, update=update, seconds=round(clock, 1))
         got = probe(agent, pairs)
         row.update({k: round(got[k], 4) if k in got else "" for k in PROBES})  # HIQL: V's probes only
@@ -123,6 +165,8 @@ def main() -> None:
     parser.add_argument("--dataset", help="a dataset directory with validation episodes; needed to train")
     parser.add_argument("--preset", default="ppp-cube-state/ec-iql")
     parser.add_argument("--set", nargs="*", default=[], help="config overrides, e.g. eit.critic_init=open")
+    parser.add_argument("--critic-from", default=None, help="train another preset's critic in its place")
+    parser.add_argument("--value-from", default=None, help="train another preset's V in its place")
     parser.add_argument("--label", default=None, help="the run's name in the CSV and plot (default: preset)")
     parser.add_argument("--updates", type=int, default=5000)
     parser.add_argument("--every", type=int, default=250)

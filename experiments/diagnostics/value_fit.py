@@ -23,7 +23,7 @@ per-update learning speed, not the IQL losses, the relabelling or the normalisat
 ``--network critic`` fits the twin critics instead, Q(s_i, a_i, g) at the data's own action (the same
 target: the data's return from there), to see whether EC-IQL's AdaLN critic, whose blocks start as the
 identity (so Q starts constant in s, a and g), is what holds its V back inside IQL, where V regresses
-on the target critics.
+on the target critics; ``--set eit.critic_init=open --label "ec-iql Q (open)"`` fits the open-gated one.
 
 Writes ``results/diagnostics/value-fit.csv`` (one row per method, learning rate and score; rows of
 other settings are kept) and ``docs/results/diagnostics/value-fit.png`` (``--plot-only`` redraws it).
@@ -82,7 +82,7 @@ def evaluate(
 
 
 def fit(method: str, dataset: Dataset, train: ProbePairs, val: ProbePairs, args) -> list[dict]:
-    config = build_config(overrides=[f"preset={PRESETS[method]}", f"seed={args.seed}"])
+    config = build_config(overrides=[f"preset={PRESETS[method]}", f"seed={args.seed}", *args.set])
     torch.manual_seed(args.seed)
     agent = build_agent(config, dataset, torch.device("cpu"))
     lr = args.lr if args.lr is not None else config.iql.lr
@@ -93,7 +93,7 @@ def fit(method: str, dataset: Dataset, train: ProbePairs, val: ProbePairs, args)
     y_val = hindsight_value(val.steps_to_goal, discount)
     s_all, g_all = agent.prepare(train.observations), agent.prepare(train.goals)
     a_all = torch.as_tensor(train.actions, dtype=torch.float32)
-    name = method if args.network == "value" else f"{method} Q"
+    name = args.label or (method if args.network == "value" else f"{method} Q")
     rng = np.random.default_rng(args.seed)
     rows, clock, running = [], 0.0, []
 
@@ -177,6 +177,8 @@ def main() -> None:
         default="value",
         help="fit V(s, g), or the twin critics Q(s, a, g) at the data's action (rows named 'METHOD Q')",
     )
+    parser.add_argument("--set", nargs="*", default=[], help="config overrides, e.g. eit.critic_init=open")
+    parser.add_argument("--label", default=None, help="the rows' method name (one method only)")
     parser.add_argument("--batch-size", type=int, default=512)
     parser.add_argument("--lr", type=float, default=None, help="default: the preset's (3e-4)")
     parser.add_argument("--seed", type=int, default=0)
@@ -192,6 +194,8 @@ def main() -> None:
         print(f"wrote {args.plot}")
         return
     methods = [m for m in args.methods.split(",") if m]
+    if args.label and len(methods) != 1:
+        parser.error("--label names the rows of one method: give --methods one method")
     unknown = sorted(set(methods) - set(PRESETS))
     if unknown:
         parser.error(f"unknown methods {unknown}; choose from {sorted(PRESETS)}")
