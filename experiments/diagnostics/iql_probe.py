@@ -18,11 +18,13 @@ eit.critic_init=open``) compared with the reference.
 Rows of other (label, seed) runs in ``--out`` are kept and the plot shows them all; runs at the same time
 should write separate files (concatenated afterwards, then ``--plot-only``), as the CSV is rewritten whole.
 
-``--critic-from PRESET`` / ``--value-from PRESET`` swap one network for another preset's (built for the same
-dataset and seed, with its own optimiser and, for the critic, its own target copy): EC-IQL with GCIQL's MLP
-critic, or GCIQL with EC-IQL's EIT critic, says which of the two networks holds V back inside IQL. Both
-agents normalise observations with the same per-element statistics, so only the layout differs (an MLP
-takes the flattened entity array, an EIT the (M, F) array); ``Reshaped`` adapts it.
+``--critic-from PRESET`` / ``--value-from PRESET`` swap one network for another preset's (built for the
+same dataset and seed, with its own optimiser and, for the critic, its own target copy): EC-IQL with
+GCIQL's MLP critic, or GCIQL with EC-IQL's EIT critic, says which of the two networks holds V back inside
+IQL. Both agents normalise observations with the same per-element statistics, so only the layout differs
+(an MLP takes the flattened entity array, an EIT the (M, F) array); ``Reshaped`` adapts it.
+``--value-goals 0,1,0`` draws V's and Q's goals as ``value_fit.py`` draws its pairs (a uniform future
+frame, no next-frame share).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from hecrl_agents.compiled import compile_agent, should_compile
 from hecrl_agents.config import build_config
 from hecrl_agents.diagnostics import probe, probe_pairs
 from hecrl_agents.train import Trainer, build_agent
+from hecrl_data.sampler import GoalDistribution
 
 PROBES = ["value_rank_far", "q_rank_far", "value_rank", "bc_mse", "q_action_grad"]
 LOSSES = {"value_loss": "value/loss", "critic_loss": "critic/loss"}  # CSV column: training metric
@@ -84,6 +87,9 @@ def run(args) -> list[dict]:
     config = build_config(overrides=overrides)
     torch.manual_seed(config.seed)
     trainer = Trainer(config)
+    if args.value_goals is not None:  # (p_next, p_future, p_random) of V's and Q's relabelled goals
+        p_next, p_future, p_random = (float(p) for p in args.value_goals.split(","))
+        trainer.sampler.config.value_goals = GoalDistribution(p_next, p_future, p_random)
     agent = trainer.agent
     pairs = probe_pairs(trainer.dataset, "val", pairs_per_episode=32, seed=0)  # the trainer's pairs
     swap_networks(agent, trainer, args, pairs.observations)
@@ -91,7 +97,8 @@ def run(args) -> list[dict]:
         compile_agent(agent)
     rows, clock, losses = [], 0.0, {key: [] for key in LOSSES}
     swaps = [f"{net}-from={p}" for net, p in (("value", args.value_from), ("critic", args.critic_from)) if p]
-    settings = " ".join([*args.set, *swaps])
+    goals = [f"value-goals={args.value_goals}"] if args.value_goals else []
+    settings = " ".join([*args.set, *swaps, *goals])
 
     def record(update: int) -> None:
         row = {"label": args.label, "preset": args.preset, "settings": settings}
@@ -167,6 +174,11 @@ def main() -> None:
     parser.add_argument("--set", nargs="*", default=[], help="config overrides, e.g. eit.critic_init=open")
     parser.add_argument("--critic-from", default=None, help="train another preset's critic in its place")
     parser.add_argument("--value-from", default=None, help="train another preset's V in its place")
+    parser.add_argument(
+        "--value-goals",
+        default=None,
+        help="p_next,p_future,p_random of the value goals (default: the paper's 0.2,0.8,0; fit-alone: 0,1,0)",
+    )
     parser.add_argument("--label", default=None, help="the run's name in the CSV and plot (default: preset)")
     parser.add_argument("--updates", type=int, default=5000)
     parser.add_argument("--every", type=int, default=250)
