@@ -190,6 +190,14 @@ def main() -> None:
     parser.add_argument("--plot-only", action="store_true", help="redraw the plot from --out, train nothing")
     args = parser.parse_args()
     args.label = args.label or args.preset
+    if args.value_goals is not None:
+        try:
+            probabilities = [float(p) for p in args.value_goals.split(",")]
+            if len(probabilities) != 3:
+                raise ValueError("give three numbers p_next,p_future,p_random")
+            GoalDistribution(*probabilities)
+        except ValueError as error:
+            parser.error(f"--value-goals {args.value_goals}: {error}")
     if not args.plot_only:
         if args.dataset is None or not Path(args.dataset).is_dir():
             parser.error(f"--dataset {args.dataset}: no such directory")
