@@ -84,6 +84,29 @@ def test_open_critic_init_starts_q_as_a_function_of_state_and_goal():
         assert block.modulation.weight.grad.abs().sum() > 0  # the action's weights learn from update 1
 
 
+def test_token_critic_sees_state_goal_and_action_from_the_start_and_stays_invariant():
+    """``eit.critic_action=token``: the action is one more token, so Q is a function of s, a and g at
+    initialisation (the reference's AdaLN-Zero Q is constant there) and stays permutation invariant."""
+    config = EITConfig(embed_dim=32, heads=4, hidden_dim=64, critic_action="token")
+    _, _, critic, _ = _networks(config)
+    s, g, a = torch.randn(6, 3, 7), torch.randn(6, 3, 7), torch.rand(6, 3) * 2 - 1
+    q = critic(s, a, g)
+    assert q.shape == (2, 6)
+    assert not torch.allclose(q, q[:, :1].expand_as(q)), "s and g reach Q at initialisation"
+    assert not torch.allclose(critic(s, -a, g), q), "the action reaches Q at initialisation"
+    assert not torch.allclose(critic(s, a, torch.randn(6, 3, 7)), q), "the goal reaches Q at initialisation"
+    perm = torch.randperm(3)
+    torch.testing.assert_close(critic(s[:, perm], a, g[:, torch.randperm(3)]), q, atol=1e-5, rtol=1e-5)
+    q.sum().backward()
+    encoder = critic.critics[0].encoder
+    for block in (encoder.self1, encoder.cross, encoder.self2, encoder.aggregate):
+        assert block.modulation is None
+        assert block.mlp[0].weight.grad.abs().sum() > 0
+    assert critic.critics[0].action_embedding[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="critic_init"):
+        EITConfig(critic_action="token", critic_init="open")
+
+
 def test_cosine_schedule_matches_the_spec_table():
     sch = CosineSchedule(10)
     betas = [0.0279, 0.0755, 0.1244, 0.1772, 0.2373, 0.3099, 0.4040, 0.5370, 0.7438, 0.999]

@@ -9,7 +9,8 @@ added (view 0 first).
 
 Layer order (V and pi): proj -> Self -> Cross(goal) -> Self -> Agg (a learned query token attends over
 the entities) -> LayerNorm -> MLP head. Q conditions every block on the action by AdaLN (shift, scale
-and gate from an action embedding; zero-initialised, so Q starts constant). See docs/agents.md.
+and gate from an action embedding; zero-initialised, so Q starts constant); ``critic_action='token'``
+makes the action one more token instead (not the paper's). See docs/agents.md.
 """
 
 from __future__ import annotations
@@ -49,6 +50,18 @@ class EITConfig:
     identity and Q(s, a, g) starts constant. open: the gates' biases start at 1, so Q's blocks start as
     V's plain pre-norm blocks (s and g reach Q from the first update); the action still enters through
     zero-initialised weights. A diagnosis switch (docs/results.md), not the paper's setting."""
+    critic_action: Literal["adaln", "token"] = "adaln"
+    """How the action enters Q. adaln (the reference): AdaLN modulation of every block (``critic_init``).
+    token: the embedded action is one more token beside the state's entities, and Q's blocks are V's
+    plain ones, so s, g and a all reach Q from the first update. Not the paper's setting: the
+    faster-learning critic of docs/results.md ("A critic that learns at V's pace")."""
+
+    def __post_init__(self) -> None:
+        if self.critic_action == "token" and self.critic_init != "zero":
+            raise ValueError(
+                f"eit.critic_init={self.critic_init!r} sets the AdaLN gates, which eit.critic_action='token' "
+                "does not have; leave critic_init at 'zero' or use critic_action='adaln'"
+            )
 
 
 def _init_block_linears(module: nn.Module) -> None:
@@ -233,8 +246,16 @@ class EITEncoder(nn.Module):
         else:
             self.final_norm = nn.LayerNorm(d)
 
-    def forward(self, s: torch.Tensor, g: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        s: torch.Tensor,
+        g: torch.Tensor,
+        cond: torch.Tensor | None = None,
+        extra_token: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         x, goal = self.project(s), self.project(g)
+        if extra_token is not None:  # (B, d), e.g. Q's action: one more token beside the state's entities
+            x = torch.cat([x, extra_token[:, None].to(x.dtype)], dim=1)
         x = self.self1(x, cond=cond)
         x = self.cross(x, goal, cond=cond)
         x = self.self2(x, cond=cond)
@@ -280,17 +301,22 @@ class EITActor(nn.Module):
 
 
 class EITCritic(nn.Module):
-    """Q(s, a, g) with AdaLN action conditioning in every block, shape (B,)."""
+    """Q(s, a, g), shape (B,): the action conditions every block by AdaLN (the reference), or joins the
+    state's entities as one more token (``critic_action='token'``)."""
 
     def __init__(self, feature_dim: int, action_dim: int, config: EITConfig):
         super().__init__()
         d, hidden = config.embed_dim, config.hidden_dim
+        self.action_as_token = config.critic_action == "token"
         self.action_embedding = nn.Sequential(nn.Linear(action_dim, hidden), nn.GELU(), nn.Linear(hidden, d))
-        self.encoder = EITEncoder(feature_dim, config, adaln=True)
+        self.encoder = EITEncoder(feature_dim, config, adaln=not self.action_as_token)
         self.head = _head(d, hidden, 1, layer_norm=True)
 
     def forward(self, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        return self.head(self.encoder(s, g, cond=self.action_embedding(a))).squeeze(-1)
+        action = self.action_embedding(a)
+        if self.action_as_token:
+            return self.head(self.encoder(s, g, extra_token=action)).squeeze(-1)
+        return self.head(self.encoder(s, g, cond=action)).squeeze(-1)
 
 
 class EITTwinQ(nn.Module):
