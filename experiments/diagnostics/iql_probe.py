@@ -8,7 +8,7 @@ identity at initialisation). This script trains one agent with its own update (t
 sampler and batch, compiled where the trainer would compile it) and no rollouts, and records the
 training probes (``hecrl_agents.diagnostics``: V's and Q1's held-out rank, BC error, Q's action gradient)
 every ``--every`` updates, so the lag can be read update by update and a switch (``--set
-eit.critic_init=open``) compared with the reference.
+eit.critic_init=open``, ``--set eit.critic_action=token``) compared with the reference.
 
     uv run python experiments/diagnostics/iql_probe.py --dataset runs/datasets/ppp2-e99a32ff7b97 \\
         --preset ppp-cube-state/ec-iql --set eit.critic_init=open --label "EC-IQL, open critic" \\

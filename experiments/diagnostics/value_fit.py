@@ -23,7 +23,8 @@ per-update learning speed, not the IQL losses, the relabelling or the normalisat
 ``--network critic`` fits the twin critics instead, Q(s_i, a_i, g) at the data's own action (the same
 target: the data's return from there), to see whether EC-IQL's AdaLN critic, whose blocks start as the
 identity (so Q starts constant in s, a and g), is what holds its V back inside IQL, where V regresses
-on the target critics; ``--set eit.critic_init=open --label "ec-iql Q (open)"`` fits the open-gated one.
+on the target critics; ``--set eit.critic_init=open --label "ec-iql Q (open)"`` fits the open-gated one,
+``--set eit.critic_action=token --label "ec-iql Q (token)"`` the one that takes the action as a token.
 
 Writes ``results/diagnostics/value-fit.csv`` (one row per method, learning rate and score; rows of
 other settings are kept) and ``docs/results/diagnostics/value-fit.png`` (``--plot-only`` redraws it).
