@@ -187,8 +187,20 @@ def test_checkpoint_loads_with_identical_actions(dataset, tmp_path):
     assert checkpoint["env_id"] == "hecrl_envs:HECRL/PPP-Cube-1-v0" and checkpoint["step"] == 3
     obs = dataset.episode(0)["observations/observation"][:5]
     np.testing.assert_array_equal(agent.act(obs, obs[::-1]), trainer.agent.act(obs, obs[::-1]))
-    with pytest.raises(ConfigError, match=r"holds a run with different settings \(agent\)"):
+    with pytest.raises(ConfigError, match=r"different settings \(saved -> now: agent: 'gciql' -> 'hiql'\)"):
         train(dataset, tmp_path / "c", 4, agent="hiql")
+
+
+def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(dataset, tmp_path):
+    """A switch added after a run started (its default: the behaviour before it existed) must not strand
+    the run's checkpoints: the saved config is read back with this version's defaults."""
+    train(dataset, tmp_path / "old", 3)
+    path = tmp_path / "old" / "checkpoints" / "latest.pt"
+    checkpoint = torch.load(path, weights_only=False)
+    del checkpoint["config"]["eit"]["critic_action"]  # as saved before the field was added
+    torch.save(checkpoint, path)
+    resumed = train(dataset, tmp_path / "old", 4)
+    assert resumed.step == 4 and [h["step"] for h in resumed.history] == [3, 4]
 
 
 def test_eval_on_an_env_with_another_observation_shape_fails_clearly(dataset, tmp_path):

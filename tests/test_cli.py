@@ -245,7 +245,8 @@ def test_rerunning_the_same_train_command_resumes(sgiql_checkpoint, capsys):
     code, out, err = run(train_main, [*argv, "--steps", "4"], capsys)
     assert code == 0 and "gciql (resumed)" in err and '"step": 4' in out
     code, _, err = run(train_main, [*argv, "--steps", "4", "--iql.alpha", "0.5"], capsys)
-    assert code == 2 and "holds a run with different settings (iql); use a new --out" in err
+    assert code == 2 and "different settings (saved -> now: iql.alpha: " in err
+    assert "-> 0.5); use a new --out" in err
 
 
 # ----- the commands the README and docs/ show -----

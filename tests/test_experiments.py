@@ -7,8 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hecrl_agents.config import _flatten as flatten_keys
-from hecrl_agents.config import build_config
+from hecrl_agents.config import build_config, flatten_keys
 from hecrl_agents.experiments import ExperimentError, load_experiment, plan_runs
 from hecrl_agents.experiments.index import read_notes, write_index
 from hecrl_agents.experiments.paper import PaperResults

@@ -321,11 +321,13 @@ def _first(cls) -> str:
     return next(iter(_fields(cls)))
 
 
-def _flatten(mapping: dict, prefix: str = "") -> dict:
+def flatten_keys(mapping: dict, prefix: str = "") -> dict:
+    """Nested tables -> dotted keys, as config files and ``--set`` write them: {"eit": {"heads": 4}} ->
+    {"eit.heads": 4}."""
     out = {}
     for key, value in mapping.items():
         if isinstance(value, dict):
-            out.update(_flatten(value, f"{prefix}{key}."))
+            out.update(flatten_keys(value, f"{prefix}{key}."))
         else:
             out[prefix + key] = value
     return out
@@ -336,11 +338,11 @@ def read_file(path: str | Path) -> dict:
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     if path.suffix == ".json":
-        return _flatten(json.loads(path.read_text()))
+        return flatten_keys(json.loads(path.read_text()))
     if path.suffix == ".toml":
         import tomllib
 
-        return _flatten(tomllib.loads(path.read_text()))
+        return flatten_keys(tomllib.loads(path.read_text()))
     raise ConfigError(f"config file {path}: expected a .toml or .json file")
 
 
@@ -394,7 +396,7 @@ def config_from_dict(mapping: dict) -> TrainConfig:
     import warnings
 
     config = TrainConfig()
-    for key, value in _flatten(mapping).items():
+    for key, value in flatten_keys(mapping).items():
         try:
             set_key(config, key, value)
         except ConfigError as error:

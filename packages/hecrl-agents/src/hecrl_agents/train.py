@@ -25,6 +25,7 @@ from hecrl_agents.config import (
     ConfigError,
     TrainConfig,
     config_from_dict,
+    flatten_keys,
     to_dict,
 )
 from hecrl_agents.diagnostics import probe, probe_pairs
@@ -216,12 +217,16 @@ class Trainer:
             "data",
             "probes",
         )
-        saved = _training_settings(checkpoint["config"], free)
-        current = _training_settings(to_dict(self.config), free)
+        # read back through this version's TrainConfig: a setting added since the run started takes its
+        # default (the behaviour before it existed), so adding a switch never strands a run's checkpoints
+        saved = flatten_keys(_training_settings(to_dict(config_from_dict(checkpoint["config"])), free))
+        current = flatten_keys(_training_settings(to_dict(self.config), free))
         if saved != current:
-            diff = sorted(k for k in current if saved.get(k) != current[k])
+            diff = [f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in sorted(current | saved)
+                    if saved.get(k) != current.get(k)]  # fmt: skip
             raise ConfigError(
-                f"{self.out} holds a run with different settings ({', '.join(diff)}); use a new --out"
+                f"{self.out} holds a run with different settings (saved -> now: {'; '.join(diff)}); "
+                "use a new --out"
             )
         self.agent.load_checkpoint(checkpoint)
         self.step = checkpoint["step"]

@@ -16,8 +16,14 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hecrl_agents.config import ENTITY_AGENTS, ConfigError, TrainConfig, build_config, to_dict
-from hecrl_agents.config import _flatten as flatten_keys  # nested tables -> dotted keys, as config files
+from hecrl_agents.config import (
+    ENTITY_AGENTS,
+    ConfigError,
+    TrainConfig,
+    build_config,
+    flatten_keys,  # nested tables -> dotted keys, as config files
+    to_dict,
+)
 from hecrl_agents.experiments.paper import PAPER_TABLES, PaperResults, find_paper_csv
 from hecrl_agents.experiments.schema import (
     CHECKPOINTS,
