@@ -431,6 +431,40 @@ def test_a_job_stopped_by_a_signal_is_reported_as_stopped_not_failed(tmp_path, m
     assert "STOPPED" in capsys.readouterr().out
 
 
+def test_a_stopped_sweep_kills_a_job_that_ignores_sigterm_after_its_grace(tmp_path, monkeypatch, capsys):
+    """Ctrl-C or SIGTERM of the sweep waits STOP_GRACE_SECONDS for each job to save and exit, then kills
+    it and says so: a job stuck in shutdown never hangs the sweep."""
+    import subprocess
+    import sys
+
+    from hecrl_agents.experiments import launchers
+
+    spec = JobSpec("run", "x.toml", 1, "runs", "data", "results", method="gciql", seed=0)
+    code = "import signal as s, time; s.signal(s.SIGTERM, s.SIG_IGN); print(1, flush=True); time.sleep(60)"
+
+    class StubbornLauncher(launchers.LocalLauncher):
+        def _start(self, spec):
+            process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+            process.stdout.readline()  # SIGTERM is ignored from here on
+            return process, tmp_path / f"{spec.name}.json", (tmp_path / f"{spec.name}.log").open("a")
+
+    real_sleep, calls = time.sleep, []
+
+    def interrupted_once(seconds):  # Ctrl-C at the launcher's first pause
+        calls.append(seconds)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        real_sleep(seconds)
+
+    monkeypatch.setattr(launchers, "STOP_GRACE_SECONDS", 1)
+    monkeypatch.setattr(launchers.time, "sleep", interrupted_once)
+    started = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        StubbornLauncher(1, tmp_path).run([spec])
+    assert time.monotonic() - started < 30
+    assert "STOPPED gciql-seed_0 (did not stop within 1 s of SIGTERM, killed" in capsys.readouterr().out
+
+
 def test_a_curve_variant_is_evaluated_at_every_evaluation_of_its_run(tmp_path, shared_data):
     """`curve = true`: EC-IQL as the paper makes it (EC-SGIQL's checkpoints with the subgoals off), one
     evaluation beside each of the trained run's, on its update axis; the run's own evaluations keep
@@ -464,6 +498,30 @@ curve = true
     assert [int(r["step"]) for r in curve] == [10, 20]
 
 
+def _process_tree(root: int) -> dict[str, str]:
+    """{pid: "state wchan cmdline"} of ``root`` and its descendants (Linux /proc), for a hang's report."""
+    from pathlib import Path
+
+    parents, info = {}, {}
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit():
+                stat = (proc / "stat").read_text()
+                fields = stat[stat.rindex(")") + 2 :].split()
+                parents[proc.name] = fields[1]
+                command = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                info[proc.name] = f"{fields[0]} {(proc / 'wchan').read_text()} {command[:160]}"
+        except OSError:
+            continue
+    tree, frontier = {}, [str(root)]
+    while frontier:
+        pid = frontier.pop()
+        if pid in info:
+            tree[pid] = info[pid]
+        frontier += [child for child, parent in parents.items() if parent == pid]
+    return tree
+
+
 def test_sigterm_of_the_sweep_stops_its_jobs_with_their_checkpoints(tmp_path, shared_data):
     """`kill PID` of hecrl-sweep (a cluster's time limit) stops it as Ctrl-C does: the running job saves
     its checkpoint and exits, the sweep says it stopped and exits with 130, and no job is left running."""
@@ -487,7 +545,15 @@ def test_sigterm_of_the_sweep_stops_its_jobs_with_their_checkpoints(tmp_path, sh
         time.sleep(0.5)
     spec = str(tmp_path / "runs/long/jobs/gciql-seed_0.json")
     os.kill(sweep_process.pid, signal.SIGTERM)
-    out, err = sweep_process.communicate(timeout=120)
+    try:
+        out, err = sweep_process.communicate(timeout=120)
+    except subprocess.TimeoutExpired:  # say which process hung and where, then clean up
+        stuck = _process_tree(sweep_process.pid)
+        for pid in stuck:
+            os.kill(int(pid), signal.SIGKILL)
+        out, err = sweep_process.communicate()
+        pytest.fail(f"no exit 120 s after SIGTERM; processes {stuck}; stdout {out!r}; stderr {err!r}; "
+                    f"job log {log.read_text(errors='replace')[-1500:]!r}")  # fmt: skip
     assert sweep_process.returncode == 130, (out, err)
     assert "STOPPED gciql-seed_0 (checkpoint saved)" in out and "the same command resumes" in err
     assert (tmp_path / "runs/long/gciql/seed_0/checkpoints/latest.pt").is_file()

@@ -270,18 +270,19 @@ class Trainer:
         if should_compile(cfg.compile, cfg.steps - self.step, cfg.agent):
             compile_agent(self.agent)  # compiles at the first update (minutes on a CPU; then faster)
             self.compiled = True
-        (self.out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
-        writer = SummaryWriter(str(self.out / "tensorboard"))
-        bar = tqdm(
-            total=cfg.steps,
-            initial=self.step,
-            desc=f"{cfg.agent} {'(resumed) ' if resumed else ''}{'(compiled) ' if self.compiled else ''}",
-            unit="update",
-            dynamic_ncols=True,
-        )
-        started, start_step = time.perf_counter(), self.step
-        try:
-            with self.stop_signals():
+        # stop signals from before the progress bar's first line (the sign a run has started) to the end
+        with self.stop_signals():
+            (self.out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+            writer = SummaryWriter(str(self.out / "tensorboard"))
+            bar = tqdm(
+                total=cfg.steps,
+                initial=self.step,
+                desc=f"{cfg.agent} {'(resumed) ' if resumed else ''}{'(compiled) ' if self.compiled else ''}",
+                unit="update",
+                dynamic_ncols=True,
+            )
+            started, start_step = time.perf_counter(), self.step
+            try:
                 if resumed and self.evaluation_missing():  # stopped during the evaluation at this step
                     self.evaluate_and_checkpoint(writer, bar)
                 while self.step < cfg.steps:
@@ -301,16 +302,16 @@ class Trainer:
                         bar.set_postfix({k.split("/")[0]: f"{metrics[k]:.3f}" for k in shown})
                     if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
                         self.evaluate_and_checkpoint(writer, bar)
-        except KeyboardInterrupt:
-            self.save("latest")  # nothing lost: the same command resumes from this update
-            bar.write(
-                f"stopped at update {self.step}: saved {self.checkpoint_path('latest')}; "
-                "the same command resumes from there"
-            )
-            raise
-        finally:
-            bar.close()
-            writer.close()
+            except KeyboardInterrupt:
+                self.save("latest")  # nothing lost: the same command resumes from this update
+                bar.write(
+                    f"stopped at update {self.step}: saved {self.checkpoint_path('latest')}; "
+                    "the same command resumes from there"
+                )
+                raise
+            finally:
+                bar.close()
+                writer.close()
         return self.history[-1] if self.history else {}
 
     def evaluate_and_checkpoint(self, writer, bar) -> None:

@@ -71,6 +71,10 @@ def say(message: str) -> None:
 
 
 # ----- local processes -----
+STOP_GRACE_SECONDS = 300
+"""How long a stopped sweep waits for its local jobs to finish their update in progress and save."""
+
+
 class LocalLauncher:
     """Jobs as child processes of this interpreter, at most ``jobs`` at a time."""
 
@@ -133,14 +137,23 @@ class LocalLauncher:
         except KeyboardInterrupt:
             for process, *_ in running.values():  # only the processes this launcher started
                 process.terminate()  # a training job saves its checkpoint at the update in progress
-            for index, (process, _, handle, _) in running.items():
-                process.wait()
+            deadline = time.monotonic() + STOP_GRACE_SECONDS
+            for index, (process, spec_path, handle, _) in running.items():
+                try:
+                    process.wait(timeout=max(1.0, deadline - time.monotonic()))
+                    how = (
+                        "checkpoint saved"
+                        if process.returncode == STOPPED_EXIT
+                        else f"exit code {process.returncode}"
+                    )
+                except subprocess.TimeoutExpired:  # never hang the sweep on a job that does not stop
+                    process.kill()
+                    process.wait()
+                    how = (
+                        f"did not stop within {STOP_GRACE_SECONDS} s of SIGTERM, killed; its last "
+                        f"checkpoint resumes it; see {spec_path.with_suffix('.log')}"
+                    )
                 handle.close()
-                how = (
-                    "checkpoint saved"
-                    if process.returncode == STOPPED_EXIT
-                    else f"exit code {process.returncode}"
-                )
                 say(f"STOPPED {specs[index].name} ({how})")
             raise
         return [outcomes[i] for i in range(len(specs))]
