@@ -107,6 +107,25 @@ def test_token_critic_sees_state_goal_and_action_from_the_start_and_stays_invari
         EITConfig(critic_action="token", critic_init="open")
 
 
+def test_critic_head_norm_switch_gives_q_the_value_heads_shape():
+    """``eit.critic_head_norm=false``: Q's head is V's (no LayerNorm after each GELU); the default keeps
+    the reference's three, and checkpoints of either load only into the same shape."""
+    config = EITConfig(embed_dim=32, heads=4, hidden_dim=64, critic_action="token")
+    plain = EITConfig(embed_dim=32, heads=4, hidden_dim=64, critic_action="token", critic_head_norm=False)
+    value, _, normed, _ = _networks(config)
+    _, _, unnormed, _ = _networks(plain)
+
+    def norms(module):
+        return sum(isinstance(m, torch.nn.LayerNorm) for m in module.head)
+
+    assert [norms(c) for c in normed.critics] == [3, 3] and [norms(c) for c in unnormed.critics] == [0, 0]
+    assert [type(m) for m in unnormed.critics[0].head] == [type(m) for m in value.head]
+    s, g, a = torch.randn(6, 3, 7), torch.randn(6, 3, 7), torch.rand(6, 3) * 2 - 1
+    assert unnormed(s, a, g).shape == (2, 6)
+    with pytest.raises(RuntimeError, match="state_dict"):
+        unnormed.load_state_dict(normed.state_dict())
+
+
 def test_cosine_schedule_matches_the_spec_table():
     sch = CosineSchedule(10)
     betas = [0.0279, 0.0755, 0.1244, 0.1772, 0.2373, 0.3099, 0.4040, 0.5370, 0.7438, 0.999]

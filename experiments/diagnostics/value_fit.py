@@ -25,6 +25,9 @@ target: the data's return from there), to see whether EC-IQL's AdaLN critic, who
 identity (so Q starts constant in s, a and g), is what holds its V back inside IQL, where V regresses
 on the target critics; ``--set eit.critic_init=open --label "ec-iql Q (open)"`` fits the open-gated one,
 ``--set eit.critic_action=token --label "ec-iql Q (token)"`` the one that takes the action as a token.
+``--actions zero`` feeds every critic the zero action (train and held-out): a critic that then fits as
+fast as V is slowed by its action input, one that stays slow by something else it does not share with V.
+``--head-norm off`` removes the LayerNorms of the critics' heads (the one other part V lacks).
 
 Writes ``results/diagnostics/value-fit.csv`` (one row per method, learning rate and score; rows of
 other settings are kept) and ``docs/results/diagnostics/value-fit.png`` (``--plot-only`` redraws it).
@@ -62,7 +65,7 @@ def predict(agent, network: str, s: torch.Tensor, a: torch.Tensor, g: torch.Tens
 
 
 def evaluate(
-    agent, network: str, pairs: ProbePairs, targets: np.ndarray, chunk: int = 2048
+    agent, network: str, pairs: ProbePairs, targets: np.ndarray, chunk: int = 2048, zero_actions=False
 ) -> dict[str, float]:
     """Held-out scores of V, or of Q_1 at the data's action (the probes' ``q_data``)."""
     values = []
@@ -70,6 +73,8 @@ def evaluate(
         rows = slice(start, start + chunk)
         s, g = agent.prepare(pairs.observations[rows]), agent.prepare(pairs.goals[rows])
         a = torch.as_tensor(pairs.actions[rows], dtype=torch.float32)
+        if zero_actions:
+            a = torch.zeros_like(a)
         with torch.no_grad():
             out = predict(agent, network, s, a, g)
         values.append(out if network == "value" else out[0])
@@ -88,19 +93,30 @@ def fit(method: str, dataset: Dataset, train: ProbePairs, val: ProbePairs, args)
     agent = build_agent(config, dataset, torch.device("cpu"))
     lr = args.lr if args.lr is not None else config.iql.lr
     network = agent.value if args.network == "value" else agent.critic
+    if (
+        args.head_norm == "off"
+    ):  # the critics' heads are [Linear -> GELU -> LayerNorm] x 3 -> Linear; V's lack the LNs
+        for head in [
+            m.head for m in network.modules() if isinstance(getattr(m, "head", None), torch.nn.Sequential)
+        ]:
+            for i, layer in enumerate(head):
+                if isinstance(layer, torch.nn.LayerNorm):
+                    head[i] = torch.nn.Identity()
     optimiser = torch.optim.Adam(network.parameters(), lr=lr)
     discount = config.iql.discount
     y_train = torch.as_tensor(hindsight_value(train.steps_to_goal, discount), dtype=torch.float32)
     y_val = hindsight_value(val.steps_to_goal, discount)
     s_all, g_all = agent.prepare(train.observations), agent.prepare(train.goals)
     a_all = torch.as_tensor(train.actions, dtype=torch.float32)
+    if args.actions == "zero":
+        a_all = torch.zeros_like(a_all)
     name = args.label or (method if args.network == "value" else f"{method} Q")
     rng = np.random.default_rng(args.seed)
     rows, clock, running = [], 0.0, []
 
     def score(update: int) -> None:
         row = {"method": name, "lr": lr, "seed": args.seed, "update": update, "seconds": round(clock, 1)}
-        row.update(evaluate(agent, args.network, val, y_val))
+        row.update(evaluate(agent, args.network, val, y_val, zero_actions=args.actions == "zero"))
         row["train_mse"] = float(np.mean(running)) if running else float("nan")
         running.clear()
         rows.append(row)
@@ -177,6 +193,15 @@ def main() -> None:
         choices=("value", "critic"),
         default="value",
         help="fit V(s, g), or the twin critics Q(s, a, g) at the data's action (rows named 'METHOD Q')",
+    )
+    parser.add_argument(
+        "--actions",
+        choices=["data", "zero"],
+        default="data",
+        help="the critics' action input (--network critic)",
+    )
+    parser.add_argument(
+        "--head-norm", choices=["on", "off"], default="on", help="off: the heads without their LayerNorms"
     )
     parser.add_argument("--set", nargs="*", default=[], help="config overrides, e.g. eit.critic_init=open")
     parser.add_argument("--label", default=None, help="the rows' method name (one method only)")

@@ -55,6 +55,10 @@ class EITConfig:
     token: the embedded action is one more token beside the state's entities, and Q's blocks are V's
     plain ones, so s, g and a all reach Q from the first update. Not the paper's setting: the
     faster-learning critic of docs/results.md ("A critic that learns at V's pace")."""
+    critic_head_norm: bool = True
+    """Q's head: [Linear -> GELU -> LayerNorm] x 3 -> Linear (true, the reference's, as in its MLP
+    critics) or V's head without the LayerNorms (false). A diagnosis switch, not the paper's setting: the
+    normed head is what keeps an EIT critic slower than V over its first few hundred updates."""
 
     def __post_init__(self) -> None:
         if self.critic_action == "token" and self.critic_init != "zero":
@@ -310,7 +314,7 @@ class EITCritic(nn.Module):
         self.action_as_token = config.critic_action == "token"
         self.action_embedding = nn.Sequential(nn.Linear(action_dim, hidden), nn.GELU(), nn.Linear(hidden, d))
         self.encoder = EITEncoder(feature_dim, config, adaln=not self.action_as_token)
-        self.head = _head(d, hidden, 1, layer_norm=True)
+        self.head = _head(d, hidden, 1, layer_norm=config.critic_head_norm)
 
     def forward(self, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         action = self.action_embedding(a)
