@@ -151,33 +151,43 @@ def read_rows(path: Path) -> list[dict]:
 
 
 def plot(rows: list[dict], path: Path, env: str = "") -> None:
+    """One colour per (method, lr), one line style per seed; the legend beside the panels, once."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    seeds = {r["seed"] for r in rows}
-    for key in sorted({(r["method"], r["lr"], r["seed"]) for r in rows}):
-        mine = [r for r in rows if (r["method"], r["lr"], r["seed"]) == key]
-        label = f"{key[0]} (lr {key[1]:g}" + (f", seed {key[2]})" if len(seeds) > 1 else ")")
-        axes[0].plot([r["update"] for r in mine], [r["val_rank_far"] for r in mine], label=label)
-        line = axes[1].plot([r["update"] for r in mine], [r["val_mse"] for r in mine], label=label)[0]
-        axes[1].plot(
-            [r["update"] for r in mine[1:]],
-            [r["train_mse"] for r in mine[1:]],
-            ls="--",
-            color=line.get_color(),
-            label=f"{label}, training batches",
-        )
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
+    curves = sorted({(r["method"], r["lr"]) for r in rows})
+    seeds = sorted({r["seed"] for r in rows})
+    colours = plt.get_cmap("tab20" if len(curves) > 10 else "tab10")
+    styles = ["-", "--", ":", "-."]
+    for c, (method, lr) in enumerate(curves):
+        lrs = {r["lr"] for r in rows if r["method"] == method}
+        name = method + (f" (lr {lr:g})" if len(lrs) > 1 or lr != 3e-4 else "")
+        for seed in seeds:
+            mine = [r for r in rows if (r["method"], r["lr"], r["seed"]) == (method, lr, seed)]
+            if not mine:
+                continue
+            style = dict(color=colours(c % colours.N), ls=styles[seeds.index(seed) % len(styles)], lw=1.4)
+            first = seed == min(r["seed"] for r in rows if (r["method"], r["lr"]) == (method, lr))
+            updates = [r["update"] for r in mine]
+            axes[0].plot(updates, [r["val_rank_far"] for r in mine], label=name if first else None, **style)
+            axes[1].plot(updates, [r["val_mse"] for r in mine], **style)
+            axes[1].plot(
+                updates[1:], [r["train_mse"] for r in mine[1:]], **{**style, "lw": 0.8, "alpha": 0.35}
+            )
     xlabel = "updates (one network alone, regression)"
+    words = ["solid", "dashed", "dotted", "dash-dot"]
+    seed_note = ", ".join(f"{words[i % len(words)]}: seed {seed}" for i, seed in enumerate(seeds))
     axes[0].set(xlabel=xlabel, ylabel="held-out rank, far pairs", ylim=(0, 1))
-    axes[1].set(xlabel=xlabel, ylabel="MSE to V* (solid: held-out)", yscale="log")
-    axes[0].legend()
-    axes[1].legend(fontsize=7)
+    axes[1].set(xlabel=xlabel, ylabel="MSE to V* (faint: training batches)", yscale="log")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.legend(loc="center left", bbox_to_anchor=(0.78, 0.5), fontsize=8, title=seed_note)
     title = "V (or Q at the data's action) fitted to the hindsight value of the data's own trajectory"
     fig.suptitle(f"{title} ({env})" if env else title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.78, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
 
