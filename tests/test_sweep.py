@@ -431,9 +431,14 @@ def test_a_job_stopped_by_a_signal_is_reported_as_stopped_not_failed(tmp_path, m
     assert "STOPPED" in capsys.readouterr().out
 
 
-def test_a_stopped_sweep_kills_a_job_that_ignores_sigterm_after_its_grace(tmp_path, monkeypatch, capsys):
-    """Ctrl-C or SIGTERM of the sweep waits STOP_GRACE_SECONDS for each job to save and exit, then kills
-    it and says so: a job stuck in shutdown never hangs the sweep."""
+@pytest.mark.parametrize("how", ["signal", "KeyboardInterrupt"])
+def test_a_stopped_sweep_kills_a_job_that_ignores_sigterm_after_its_grace(tmp_path, monkeypatch, capsys, how):
+    """A stop signal (or a KeyboardInterrupt from elsewhere) gives each running job STOP_GRACE_SECONDS to
+    save and exit, then kills it and says so: a job stuck in shutdown never hangs the sweep. The signal
+    only sets a flag the launcher's loop reads (raised inside Popen.poll it could leave the Popen's
+    waitpid lock held and the wait after it blocked forever)."""
+    import contextlib
+    import signal
     import subprocess
     import sys
 
@@ -448,21 +453,32 @@ def test_a_stopped_sweep_kills_a_job_that_ignores_sigterm_after_its_grace(tmp_pa
             process.stdout.readline()  # SIGTERM is ignored from here on
             return process, tmp_path / f"{spec.name}.json", (tmp_path / f"{spec.name}.log").open("a")
 
+    handlers = []
+
+    @contextlib.contextmanager
+    def captured(handler):  # the launcher's stop-signal handler, called by hand below
+        handlers.append(handler)
+        yield
+
     real_sleep, calls = time.sleep, []
 
-    def interrupted_once(seconds):  # Ctrl-C at the launcher's first pause
+    def stopped_once(seconds):  # the stop arrives at the launcher's first pause
         calls.append(seconds)
         if len(calls) == 1:
-            raise KeyboardInterrupt
+            if how == "signal":
+                handlers[0](signal.SIGTERM, None)
+            else:
+                raise KeyboardInterrupt
         real_sleep(seconds)
 
+    monkeypatch.setattr(launchers, "handle_stop_signals", captured)
     monkeypatch.setattr(launchers, "STOP_GRACE_SECONDS", 1)
-    monkeypatch.setattr(launchers.time, "sleep", interrupted_once)
+    monkeypatch.setattr(launchers.time, "sleep", stopped_once)
     started = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
         StubbornLauncher(1, tmp_path).run([spec])
     assert time.monotonic() - started < 30
-    assert "STOPPED gciql-seed_0 (did not stop within 1 s of SIGTERM, killed" in capsys.readouterr().out
+    assert "STOPPED gciql-seed_0 (still running after 1 s, killed" in capsys.readouterr().out
 
 
 def test_a_curve_variant_is_evaluated_at_every_evaluation_of_its_run(tmp_path, shared_data):

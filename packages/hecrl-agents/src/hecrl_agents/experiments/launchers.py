@@ -16,6 +16,7 @@ exceeds the cores the sweep was given.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -23,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hecrl_agents.experiments.jobs import STOPPED_EXIT, JobSpec, run_job, thread_environment
+from hecrl_agents.stop_signals import handle_stop_signals, signal_name
 
 LAUNCHERS = ("local", "slurm", "ray")
 
@@ -98,65 +100,81 @@ class LocalLauncher:
         return process, spec_path, handle
 
     def run(self, specs: list[JobSpec]) -> list[Outcome]:
-        import json
-
+        """Run ``specs``, at most ``jobs`` at once. SIGTERM or Ctrl-C stops every running job (each saves
+        its checkpoint) and then raises KeyboardInterrupt. The signals only set a flag that the loop reads
+        between its steps: raised inside ``Popen.poll`` a KeyboardInterrupt can leave the Popen's waitpid
+        lock held, and the ``wait`` that follows then blocks forever (the sweep hung so)."""
+        signals: list[int] = []
         outcomes: dict[int, Outcome] = {}
         running: dict[int, tuple] = {}
-        waiting = list(enumerate(specs))
-        try:
-            while waiting or running:
-                while waiting and len(running) < self.jobs:
-                    index, spec = waiting.pop(0)
-                    process, spec_path, handle = self._start(spec)
-                    running[index] = (process, spec_path, handle, time.perf_counter())
-                    say(f"started {spec.name} ({spec.threads} threads; log {spec_path.with_suffix('.log')})")
-                for index, (process, spec_path, handle, started) in list(running.items()):
-                    if process.poll() is None:
-                        continue
-                    handle.close()
-                    del running[index]
-                    log = str(spec_path.with_suffix(".log"))
-                    result = spec_path.with_suffix(".outcome.json")
-                    minutes = (time.perf_counter() - started) / 60
-                    if process.returncode == 0 and result.is_file():
-                        outcomes[index] = Outcome(
-                            specs[index].name, True, json.loads(result.read_text()), log=log
-                        )
-                        say(f"finished {specs[index].name} in {minutes:.1f} min")
-                    elif process.returncode == STOPPED_EXIT:
-                        error = f"stopped by a signal after {minutes:.1f} min; the same sweep resumes it"
-                        outcomes[index] = Outcome(
-                            specs[index].name, False, error=error, log=log, stopped=True
-                        )
-                        say(f"STOPPED {specs[index].name} ({log}): {error}")
-                    else:
-                        error = f"exit code {process.returncode}; the end of {log}:\n{_tail(log)}"
-                        outcomes[index] = Outcome(specs[index].name, False, error=error, log=log)
-                        say(f"FAILED {specs[index].name} after {minutes:.1f} min ({log})")
-                time.sleep(0.2)
-        except KeyboardInterrupt:
-            for process, *_ in running.values():  # only the processes this launcher started
-                process.terminate()  # a training job saves its checkpoint at the update in progress
-            deadline = time.monotonic() + STOP_GRACE_SECONDS
-            for index, (process, spec_path, handle, _) in running.items():
-                try:
-                    process.wait(timeout=max(1.0, deadline - time.monotonic()))
-                    how = (
-                        "checkpoint saved"
-                        if process.returncode == STOPPED_EXIT
-                        else f"exit code {process.returncode}"
-                    )
-                except subprocess.TimeoutExpired:  # never hang the sweep on a job that does not stop
-                    process.kill()
-                    process.wait()
-                    how = (
-                        f"did not stop within {STOP_GRACE_SECONDS} s of SIGTERM, killed; its last "
-                        f"checkpoint resumes it; see {spec_path.with_suffix('.log')}"
-                    )
-                handle.close()
-                say(f"STOPPED {specs[index].name} ({how})")
-            raise
+        with handle_stop_signals(lambda signum, frame: signals.append(signum)):
+            try:
+                self._run_until_stopped(specs, signals, outcomes, running)
+            except KeyboardInterrupt:  # not through the handler (off the main thread): stop all the same
+                signals.append(signal.SIGINT)
+            if signals:
+                self._stop(running, specs, signals)
+                raise KeyboardInterrupt(signal_name(signals[0]))
         return [outcomes[i] for i in range(len(specs))]
+
+    def _run_until_stopped(self, specs: list[JobSpec], signals: list, outcomes: dict, running: dict) -> None:
+        """Start, watch and record jobs until all are done or a stop signal has come."""
+        import json
+
+        waiting = list(enumerate(specs))
+        while (waiting or running) and not signals:
+            while waiting and len(running) < self.jobs and not signals:
+                index, spec = waiting.pop(0)
+                process, spec_path, handle = self._start(spec)
+                running[index] = (process, spec_path, handle, time.perf_counter())
+                say(f"started {spec.name} ({spec.threads} threads; log {spec_path.with_suffix('.log')})")
+            for index, (process, spec_path, handle, started) in list(running.items()):
+                if process.poll() is None:
+                    continue
+                handle.close()
+                del running[index]
+                log = str(spec_path.with_suffix(".log"))
+                result = spec_path.with_suffix(".outcome.json")
+                minutes = (time.perf_counter() - started) / 60
+                if process.returncode == 0 and result.is_file():
+                    outcomes[index] = Outcome(
+                        specs[index].name, True, json.loads(result.read_text()), log=log
+                    )
+                    say(f"finished {specs[index].name} in {minutes:.1f} min")
+                elif process.returncode == STOPPED_EXIT:
+                    error = f"stopped by a signal after {minutes:.1f} min; the same sweep resumes it"
+                    outcomes[index] = Outcome(specs[index].name, False, error=error, log=log, stopped=True)
+                    say(f"STOPPED {specs[index].name} ({log}): {error}")
+                else:
+                    error = f"exit code {process.returncode}; the end of {log}:\n{_tail(log)}"
+                    outcomes[index] = Outcome(specs[index].name, False, error=error, log=log)
+                    say(f"FAILED {specs[index].name} after {minutes:.1f} min ({log})")
+            time.sleep(0.2)
+
+    def _stop(self, running: dict, specs: list[JobSpec], signals: list[int]) -> None:
+        """SIGTERM to every running job, then wait for each to save and exit: at most STOP_GRACE_SECONDS
+        in all, cut short by a second signal; a job still running then is killed, and the sweep says so."""
+        first = len(signals)
+        for process, *_ in running.values():  # only the processes this launcher started
+            process.terminate()  # a training job saves its checkpoint at the update in progress
+        deadline = time.monotonic() + STOP_GRACE_SECONDS
+        for index, (process, spec_path, handle, _) in running.items():
+            while process.poll() is None and time.monotonic() < deadline and len(signals) == first:
+                time.sleep(0.2)
+            if process.poll() is None:  # never hang the sweep on a job that does not stop
+                process.kill()
+                process.wait()
+                why = "a second signal" if len(signals) > first else f"{STOP_GRACE_SECONDS} s"
+                how = (
+                    f"still running after {why}, killed; its last checkpoint resumes it; see "
+                    f"{spec_path.with_suffix('.log')}"
+                )
+            elif process.returncode == STOPPED_EXIT:
+                how = "checkpoint saved"
+            else:
+                how = f"exit code {process.returncode}"
+            handle.close()
+            say(f"STOPPED {specs[index].name} ({how})")
 
 
 def _tail(path: str, lines: int = 15) -> str:
