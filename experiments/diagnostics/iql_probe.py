@@ -147,7 +147,7 @@ def plot(out: Path, path: Path, title: str) -> None:
 
     with out.open() as f:
         rows = list(csv.DictReader(f))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(13.5, 4.2), sharey=True)
     labels = sorted({r["label"] for r in rows})
     seeds = sorted({r["seed"] for r in rows})
     for key in sorted({(r["label"], r["seed"]) for r in rows}):
@@ -160,9 +160,11 @@ def plot(out: Path, path: Path, title: str) -> None:
             ax.plot(steps, values, label=label, **style)
     axes[0].set(xlabel="updates (IQL)", ylabel="held-out rank, far pairs", title="V(s, g)", ylim=(0, 1))
     axes[1].set(xlabel="updates (IQL)", title="Q1(s, a_data, g)")
-    axes[0].legend(fontsize=8)
+    fig.legend(
+        *axes[0].get_legend_handles_labels(), loc="center left", bbox_to_anchor=(0.74, 0.5), fontsize=8
+    )
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.74, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
 

@@ -58,7 +58,8 @@ class EITConfig:
     critic_head_norm: bool = True
     """Q's head: [Linear -> GELU -> LayerNorm] x 3 -> Linear (true, the reference's, as in its MLP
     critics) or V's head without the LayerNorms (false). A diagnosis switch, not the paper's setting: the
-    normed head is what keeps an EIT critic slower than V over its first few hundred updates."""
+    normed head keeps an EIT critic fitted alone slower than V over its first few hundred updates, yet
+    inside IQL the critic without it did worse (docs/results.md)."""
 
     def __post_init__(self) -> None:
         if self.critic_action == "token" and self.critic_init != "zero":
