@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -200,6 +201,15 @@ def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(dataset, 
     del checkpoint["config"]["eit"]["critic_action"]  # as saved before the field was added
     torch.save(checkpoint, path)
     resumed = train(dataset, tmp_path / "old", 4)
+    assert resumed.step == 4 and [h["step"] for h in resumed.history] == [3, 4]
+
+
+def test_a_run_directory_moved_elsewhere_resumes(dataset, tmp_path):
+    """A run copied to another path (another machine's runs/, or an experiment that reuses it) is the same
+    run: its saved ``out`` must not refuse the resume."""
+    train(dataset, tmp_path / "here", 3)
+    shutil.copytree(tmp_path / "here", tmp_path / "there")
+    resumed = train(dataset, tmp_path / "there", 4)
     assert resumed.step == 4 and [h["step"] for h in resumed.history] == [3, 4]
 
 

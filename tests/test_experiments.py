@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hecrl_agents.config import build_config, flatten_keys
+from hecrl_agents.config import build_config, flatten_keys, to_dict
 from hecrl_agents.experiments import ExperimentError, load_experiment, plan_runs
 from hecrl_agents.experiments.index import read_notes, write_index
 from hecrl_agents.experiments.paper import PaperResults
-from hecrl_agents.experiments.resolve import fingerprint, recipe_dir
+from hecrl_agents.experiments.resolve import fingerprint, is_current, recipe_dir
 from hecrl_agents.experiments.stats import Aggregate, stratified_bootstrap, updates_to_threshold
 from hecrl_agents.experiments.summary import group_results
 
@@ -150,6 +150,23 @@ def test_recipes_are_shared_by_content_and_fingerprints_follow_settings(tmp_path
     fp32 = plan_runs(one)[0]
     fp32.config.iql.precision = "float32"
     assert fingerprint(one, fp32) == fingerprint(one, run_one)
+
+
+def test_a_result_written_before_a_setting_existed_stays_current(tmp_path):
+    """Adding a setting changes every fingerprint (the config is hashed whole); a finished result from
+    before it, with the setting at its default, must not be trained again by the next sweep, and one
+    whose own settings or protocol differ must."""
+    tiny = load_experiment(write(tmp_path, TINY))
+    run = plan_runs(tiny)[0]
+    saved = to_dict(run.config)
+    del saved["eit"]["critic_head_norm"]  # as written before the field existed
+    old = {"done": True, "config": saved, "fingerprint": fingerprint(tiny, run, saved)}
+    assert old["fingerprint"] != fingerprint(tiny, run) and is_current(tiny, run, old)
+    other = {**saved, "iql": {**saved["iql"], "alpha": 0.2}}
+    assert not is_current(tiny, run, {**old, "config": other, "fingerprint": fingerprint(tiny, run, other)})
+    moved = load_experiment(write(tmp_path, TINY.replace("every = 10", "every = 5"), "moved.toml"))
+    assert not is_current(moved, plan_runs(moved)[0], old)  # written under another protocol
+    assert not is_current(tiny, run, {"done": True, "fingerprint": "0" * 12})  # nothing to read back
 
 
 def test_stratified_bootstrap_resamples_within_tasks():

@@ -305,6 +305,7 @@ overrides = {SMALL.replace("{ ", '{ agent = "hiql", subgoal_steps = 5, ')}
     written = write_report(ReportConfig(paths=[str(tmp_path / "results")], pages_dir=str(tmp_path / "pages")))
     page = (tmp_path / "pages/tiny.md").read_text()
     assert "## Factoredness" in page and "## Generalisation over object counts" in page
+    assert "EC-SGIQL: cubes at their goal (%)" in page and "from the checkpoints at 10 updates" in page
     for figure in ("factoredness.png", "generalisation.png"):
         assert (tmp_path / "pages/tiny" / figure).read_bytes()[:4] == b"\x89PNG"
     assert experiment.methods["ec-iql"].from_method == "ec-sgiql"

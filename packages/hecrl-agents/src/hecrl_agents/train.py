@@ -205,8 +205,10 @@ class Trainer:
         if not path.is_file():
             return False
         checkpoint = torch.load(path, map_location=self.device, weights_only=False)
-        # may change on resume (data: where the arrays live; the batches are the same)
+        # may change on resume (data: where the arrays live; the batches are the same; out: a run
+        # directory copied or moved elsewhere is the same run)
         free = (
+            "out",
             "steps",
             "eval",
             "device",

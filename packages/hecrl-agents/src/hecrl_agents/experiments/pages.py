@@ -378,8 +378,15 @@ def _generalisation_section(summary: ExperimentSummary, paper: PaperResults, ass
     counts = sorted({n for _, g in measured for n in g})
     header, rows, csv_rows = ["objects"], [], []
     series, paper_series = {}, {}
+    # all-cubes success is 0 long before an agent stops moving cubes: the share at their goal beside it
+    partial = (
+        {m.label: m.generalisation("success_fraction") for m, _ in measured} if metric == "success" else {}
+    )
     for method, _ in measured:
-        header += [f"{method.label}", f"{method.label} (paper)"]
+        header.append(method.label)
+        if partial.get(method.label):
+            header.append(f"{method.label}: cubes at their goal (%)")
+        header.append(f"{method.label} (paper)")
     for n in counts:
         row = [str(n)]
         for method, points in measured:
@@ -390,7 +397,11 @@ def _generalisation_section(summary: ExperimentSummary, paper: PaperResults, ass
                 if paper_row
                 else None
             )
-            row += [aggregate.text() if aggregate else "-", number.text() if number else "-"]
+            row.append(aggregate.text() if aggregate else "-")
+            if partial.get(method.label):
+                share = partial[method.label].get(n)
+                row.append(share.text() if share else "-")
+            row.append(number.text() if number else "-")
             if aggregate:
                 csv_rows.append(
                     [
@@ -418,9 +429,14 @@ def _generalisation_section(summary: ExperimentSummary, paper: PaperResults, ass
         ["method", "objects", "seeds", "mean", "std", "ci_low", "ci_high", "paper_mean"],
         csv_rows,
     )
+    steps = sorted(
+        {int(row["checkpoint_step"]) for m, _ in measured for r in m.results
+         for row in r.get("generalisation", []) if "checkpoint_step" in row}
+    )  # fmt: skip
+    where = f", from the checkpoints at {' / '.join(f'{s:,}' for s in steps)} updates" if steps else ""
     return (
         "## Generalisation over object counts\n\n"
-        f"The same weights evaluated on other object counts ({name}).\n\n"
+        f"The same weights evaluated on other object counts ({name}{where}).\n\n"
         + md_table(header, rows)
         + f"\n![generalisation]({link(figure)})\n"
     )

@@ -10,6 +10,7 @@ a run's small outputs in ``RESULTS/<experiment>/<method>/seed_<s>.{json,csv}``.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -21,6 +22,7 @@ from hecrl_agents.config import (
     ConfigError,
     TrainConfig,
     build_config,
+    config_from_dict,
     flatten_keys,  # nested tables -> dotted keys, as config files
     to_dict,
 )
@@ -173,13 +175,15 @@ def train_config(
     return config
 
 
-def fingerprint(experiment: Experiment, run: Run) -> str:
-    """What decides a run's results: its config (not paths or device), recipe, protocol and extras."""
-    config = {k: v for k, v in to_dict(run.config).items() if k not in MACHINE_KEYS}
+def fingerprint(experiment: Experiment, run: Run, config: dict | None = None) -> str:
+    """What decides a run's results: its config (not paths or device), recipe, protocol and extras.
+    ``config``: a result's saved settings (a dict, as written) in place of the run's."""
+    config = copy.deepcopy(to_dict(run.config) if config is None else config)
+    config = {k: v for k, v in config.items() if k not in MACHINE_KEYS}
     for section in PRECISION_KEYS:
         config[section] = {k: v for k, v in config[section].items() if k != "precision"}
     for section, agent in UNREAD_SUBGOAL_BUDGETS.items():
-        if run.config.agent != agent and config[section]["num_subgoals"] is None:
+        if config["agent"] != agent and config[section]["num_subgoals"] is None:
             config[section]["num_subgoals"] = 32  # hashed as before the budget followed the episode limit
     methods = {m: dataclasses.asdict(experiment.methods[m]) for m in [run.method, *run.derived]}
     for method in methods.values():
@@ -189,6 +193,28 @@ def fingerprint(experiment: Experiment, run: Run) -> str:
             method.pop("curve")  # hashed only when set: results from before the key stay current
     evaluation = dataclasses.asdict(experiment.evaluation)
     return _hash([config, recipe_fingerprint(experiment, run.recipe), methods, evaluation])
+
+
+def is_current(experiment: Experiment, run: Run, result: dict) -> bool:
+    """Whether a written result is what ``run`` would compute now. Its fingerprint is ``run``'s; or a
+    setting was added since (hashed, it changes every fingerprint): then the result was current when
+    written (its fingerprint is that of its own saved settings under this protocol) and those settings,
+    read back through this version's TrainConfig (an added setting takes its default, the behaviour
+    before it existed), fingerprint as ``run``'s."""
+    wanted = fingerprint(experiment, run)
+    written = result.get("fingerprint")
+    if written == wanted:
+        return True
+    saved = result.get("config")
+    if not isinstance(saved, dict):
+        return False
+    try:
+        if written != fingerprint(experiment, run, saved):
+            return False  # the protocol, recipe or method changed since
+        read_back = dataclasses.replace(run, config=config_from_dict(saved))
+    except (ConfigError, KeyError, TypeError, ValueError):
+        return False  # settings this version no longer reads
+    return fingerprint(experiment, read_back) == wanted
 
 
 def plan_runs(

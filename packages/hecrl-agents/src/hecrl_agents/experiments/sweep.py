@@ -126,14 +126,13 @@ def jobs_and_threads(
 
 
 def is_finished(experiment, run: resolve.Run, results_dir: str | Path) -> bool:
-    """True when every method of ``run`` has a result with the run's current fingerprint."""
-    wanted = resolve.fingerprint(experiment, run)
+    """True when every method of ``run`` has a finished result that is current (``resolve.is_current``)."""
     for method in [run.method, *run.derived]:
         path, _ = result_paths(results_dir, experiment.name, method, run.seed)
         if not path.is_file():
             return False
         result = read_result(path)
-        if not result.get("done") or result.get("fingerprint") != wanted:
+        if not result.get("done") or not resolve.is_current(experiment, run, result):
             return False
     return True
 
