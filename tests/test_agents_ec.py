@@ -126,6 +126,26 @@ def test_critic_head_norm_switch_gives_q_the_value_heads_shape():
         unnormed.load_state_dict(normed.state_dict())
 
 
+def test_mlp_actor_switch_gives_ec_iql_gciqls_policy_network():
+    """``eit.actor=mlp``: EC-IQL's EIT V and Q with GCIQL's flat actor, which trains through the same
+    update and refuses another entity count with the reason."""
+    from hecrl_agents.iql import IQLConfig
+    from hecrl_agents.networks import FlatEntityActor
+
+    eit = EITConfig(embed_dim=32, heads=4, hidden_dim=64, actor="mlp")
+    agent = ECIQL(
+        (3, 5), 2, ObsNormalizer(np.zeros(5), np.ones(5)), IQLConfig(hidden_dim=32, num_layers=2), eit=eit
+    )
+    assert isinstance(agent.actor, FlatEntityActor) and isinstance(agent.value, EITValue)
+    before = [p.detach().clone() for p in agent.actor.parameters()]
+    metrics = agent.update(_batch())
+    assert np.isfinite(metrics["actor/loss"])
+    assert all(not torch.equal(b, p) for b, p in zip(before, agent.actor.parameters(), strict=True))
+    assert agent.act(np.zeros((1, 3, 5), np.float32), np.zeros((1, 3, 5), np.float32)).shape == (1, 2)
+    with pytest.raises(ValueError, match="ties the agent to its training entity count"):
+        agent.act(np.zeros((1, 4, 5), np.float32), np.zeros((1, 4, 5), np.float32))
+
+
 def test_cosine_schedule_matches_the_spec_table():
     sch = CosineSchedule(10)
     betas = [0.0279, 0.0755, 0.1244, 0.1772, 0.2373, 0.3099, 0.4040, 0.5370, 0.7438, 0.999]

@@ -25,6 +25,7 @@ from hecrl_agents.acting import num_subgoals
 from hecrl_agents.diffusion import DiffuserConfig, SubgoalDiffuser
 from hecrl_agents.eit import EITActor, EITConfig, EITSubgoalActor, EITTwinQ, EITValue
 from hecrl_agents.iql import FUSED_ADAM, GCIQL, IQLConfig, _step, to_floats
+from hecrl_agents.networks import FlatEntityActor
 from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_agents.subgoals import chamfer_distance, select_subgoals
 
@@ -107,7 +108,11 @@ class ECIQL(GCIQL):
 
     def _build_networks(self) -> None:
         f, a = self.feature_dim, self.action_dim
-        self.actor = EITActor(f, a, self.eit)
+        if self.eit.actor == "mlp":  # a diagnosis switch: EC-IQL's V and Q, GCIQL's policy network
+            size = {"hidden": self.config.hidden_dim, "depth": self.config.num_layers}
+            self.actor = FlatEntityActor(self.obs_shape[0], f, a, **size)
+        else:
+            self.actor = EITActor(f, a, self.eit)
         self.value = EITValue(f, self.eit)
         self.critic = EITTwinQ(f, a, self.eit)
         self._build_extra(f, {})

@@ -61,6 +61,12 @@ class EITConfig:
     normed head keeps an EIT critic fitted alone slower than V over its first few hundred updates, yet
     inside IQL the critic without it did worse (docs/results.md)."""
 
+    actor: Literal["eit", "mlp"] = "eit"
+    """The policy network. eit (the paper's): an EIT over the entity tokens. mlp: GCIQL's actor (an MLP
+    of iql.hidden_dim x iql.num_layers) on the flattened entity arrays, so the agent is EC-IQL's V and Q
+    with a flat policy, and is tied to its training entity count. A diagnosis switch (docs/results.md,
+    "Which network holds the policy back"), not the paper's setting."""
+
     def __post_init__(self) -> None:
         if self.critic_action == "token" and self.critic_init != "zero":
             raise ValueError(

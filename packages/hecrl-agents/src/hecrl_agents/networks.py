@@ -50,6 +50,25 @@ class Actor(nn.Module):
         return torch.tanh(self.net(torch.cat([obs, goal], dim=-1)))
 
 
+class FlatEntityActor(nn.Module):
+    """``Actor`` on entity arrays (B, M, F) flattened to (B, M * F): a flat policy for an entity-centric
+    agent (``EITConfig.actor = "mlp"``), so it takes only the M it was built for."""
+
+    def __init__(self, entities: int, feature_dim: int, action_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.entities, self.feature_dim = entities, feature_dim
+        dim = entities * feature_dim
+        self.actor = Actor(dim, dim, action_dim, hidden=hidden, depth=depth)
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        if obs.shape[1:] != (self.entities, self.feature_dim) or goal.shape[1:] != obs.shape[1:]:
+            raise ValueError(
+                f"a flat actor built for {self.entities} entities got observations {tuple(obs.shape)} and "
+                f"goals {tuple(goal.shape)}; eit.actor = 'mlp' ties the agent to its training entity count"
+            )
+        return self.actor(obs.flatten(1), goal.flatten(1))
+
+
 class GoalActor(nn.Module):
     """HIQL's high level: a deterministic subgoal (a normalised observation) ĝ = f([s ; g])."""
 
