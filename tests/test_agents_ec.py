@@ -146,6 +146,32 @@ def test_mlp_actor_switch_gives_ec_iql_gciqls_policy_network():
         agent.act(np.zeros((1, 4, 5), np.float32), np.zeros((1, 4, 5), np.float32))
 
 
+def test_mlp_value_networks_switch_gives_ec_iql_gciqls_v_and_q():
+    """``eit.value_networks=mlp``: GCIQL's V and twin Q under EC-IQL's EIT policy; they train through
+    the same update, refuse another entity count, and refuse the EIT critic's switches."""
+    from hecrl_agents.eit import EITActor
+    from hecrl_agents.iql import IQLConfig
+    from hecrl_agents.networks import FlatEntityTwinQ, FlatEntityValue
+
+    eit = EITConfig(embed_dim=32, heads=4, hidden_dim=64, value_networks="mlp")
+    agent = ECIQL(
+        (3, 5), 2, ObsNormalizer(np.zeros(5), np.ones(5)), IQLConfig(hidden_dim=32, num_layers=2), eit=eit
+    )
+    assert isinstance(agent.actor, EITActor)
+    assert isinstance(agent.value, FlatEntityValue) and isinstance(agent.critic, FlatEntityTwinQ)
+    nets = (agent.value, agent.critic)
+    before = [[p.detach().clone() for p in net.parameters()] for net in nets]
+    metrics = agent.update(_batch())
+    assert np.isfinite(metrics["value/grad_norm"]) and np.isfinite(metrics["critic/grad_norm"])
+    for old, net in zip(before, nets, strict=True):
+        assert all(not torch.equal(b, p) for b, p in zip(old, net.parameters(), strict=True))
+    assert agent.values(np.zeros((1, 3, 5), np.float32), np.zeros((1, 3, 5), np.float32)).shape == (1,)
+    with pytest.raises(ValueError, match="ties the agent to its training entity count"):
+        agent.values(np.zeros((1, 4, 5), np.float32), np.zeros((1, 4, 5), np.float32))
+    with pytest.raises(ValueError, match="no EIT critic for eit.critic_action"):
+        EITConfig(value_networks="mlp", critic_action="token")
+
+
 def test_cosine_schedule_matches_the_spec_table():
     sch = CosineSchedule(10)
     betas = [0.0279, 0.0755, 0.1244, 0.1772, 0.2373, 0.3099, 0.4040, 0.5370, 0.7438, 0.999]

@@ -25,7 +25,7 @@ from hecrl_agents.acting import num_subgoals
 from hecrl_agents.diffusion import DiffuserConfig, SubgoalDiffuser
 from hecrl_agents.eit import EITActor, EITConfig, EITSubgoalActor, EITTwinQ, EITValue
 from hecrl_agents.iql import FUSED_ADAM, GCIQL, IQLConfig, _step, to_floats
-from hecrl_agents.networks import FlatEntityActor
+from hecrl_agents.networks import FlatEntityActor, FlatEntityTwinQ, FlatEntityValue
 from hecrl_agents.normalizer import ObsNormalizer
 from hecrl_agents.subgoals import chamfer_distance, select_subgoals
 
@@ -107,14 +107,18 @@ class ECIQL(GCIQL):
         return self.obs_shape[-1]
 
     def _build_networks(self) -> None:
-        f, a = self.feature_dim, self.action_dim
-        if self.eit.actor == "mlp":  # a diagnosis switch: EC-IQL's V and Q, GCIQL's policy network
-            size = {"hidden": self.config.hidden_dim, "depth": self.config.num_layers}
-            self.actor = FlatEntityActor(self.obs_shape[0], f, a, **size)
+        f, a, m = self.feature_dim, self.action_dim, self.obs_shape[0]
+        size = {"hidden": self.config.hidden_dim, "depth": self.config.num_layers}
+        if self.eit.actor == "mlp":  # a diagnosis switch: GCIQL's policy network
+            self.actor = FlatEntityActor(m, f, a, **size)
         else:
             self.actor = EITActor(f, a, self.eit)
-        self.value = EITValue(f, self.eit)
-        self.critic = EITTwinQ(f, a, self.eit)
+        if self.eit.value_networks == "mlp":  # a diagnosis switch: GCIQL's V and Q
+            self.value = FlatEntityValue(m, f, **size)
+            self.critic = FlatEntityTwinQ(m, f, a, **size)
+        else:
+            self.value = EITValue(f, self.eit)
+            self.critic = EITTwinQ(f, a, self.eit)
         self._build_extra(f, {})
 
     def prepare(self, x) -> torch.Tensor:

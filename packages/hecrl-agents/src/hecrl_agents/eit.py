@@ -66,8 +66,21 @@ class EITConfig:
     of iql.hidden_dim x iql.num_layers) on the flattened entity arrays, so the agent is EC-IQL's V and Q
     with a flat policy, and is tied to its training entity count. A diagnosis switch (docs/results.md,
     "Which network holds the policy back"), not the paper's setting."""
+    value_networks: Literal["eit", "mlp"] = "eit"
+    """V and Q. eit (the paper's): EITs over the entity tokens. mlp: GCIQL's V and twin Q (MLPs of
+    iql.hidden_dim x iql.num_layers with LayerNorm) on the flattened entity arrays, so the agent is
+    GCIQL's value networks under EC-IQL's policy, tied to its training entity count. A diagnosis
+    switch (docs/results.md, "Which network holds EC-IQL back"), not the paper's setting; the critic_*
+    switches shape the EIT Q and need their defaults here."""
 
     def __post_init__(self) -> None:
+        defaults = {"critic_init": "zero", "critic_action": "adaln", "critic_head_norm": True}
+        changed = [name for name, default in defaults.items() if getattr(self, name) != default]
+        if self.value_networks == "mlp" and changed:
+            raise ValueError(
+                f"eit.value_networks='mlp' has no EIT critic for {', '.join('eit.' + n for n in changed)} to "
+                "shape; leave them at their defaults or use value_networks='eit'"
+            )
         if self.critic_action == "token" and self.critic_init != "zero":
             raise ValueError(
                 f"eit.critic_init={self.critic_init!r} sets the AdaLN gates, which eit.critic_action='token' "

@@ -50,25 +50,6 @@ class Actor(nn.Module):
         return torch.tanh(self.net(torch.cat([obs, goal], dim=-1)))
 
 
-class FlatEntityActor(nn.Module):
-    """``Actor`` on entity arrays (B, M, F) flattened to (B, M * F): a flat policy for an entity-centric
-    agent (``EITConfig.actor = "mlp"``), so it takes only the M it was built for."""
-
-    def __init__(self, entities: int, feature_dim: int, action_dim: int, hidden: int, depth: int):
-        super().__init__()
-        self.entities, self.feature_dim = entities, feature_dim
-        dim = entities * feature_dim
-        self.actor = Actor(dim, dim, action_dim, hidden=hidden, depth=depth)
-
-    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        if obs.shape[1:] != (self.entities, self.feature_dim) or goal.shape[1:] != obs.shape[1:]:
-            raise ValueError(
-                f"a flat actor built for {self.entities} entities got observations {tuple(obs.shape)} and "
-                f"goals {tuple(goal.shape)}; eit.actor = 'mlp' ties the agent to its training entity count"
-            )
-        return self.actor(obs.flatten(1), goal.flatten(1))
-
-
 class GoalActor(nn.Module):
     """HIQL's high level: a deterministic subgoal (a normalised observation) ĝ = f([s ; g])."""
 
@@ -109,3 +90,62 @@ class TwinQ(nn.Module):
 
     def q1(self, obs: torch.Tensor, action: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.critics[0](torch.cat([obs, goal, action], dim=-1)).squeeze(-1)
+
+
+class _FlatEntityNet(nn.Module):
+    """Entity arrays (B, M, F) flattened to (B, M * F) for a flat network inside an entity-centric agent
+    (the diagnosis switches ``EITConfig.actor`` and ``EITConfig.value_networks`` = "mlp"), so it takes
+    only the M it was built for."""
+
+    def __init__(self, entities: int, feature_dim: int):
+        super().__init__()
+        self.entities, self.feature_dim = entities, feature_dim
+
+    def flatten(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if obs.shape[1:] != (self.entities, self.feature_dim) or goal.shape[1:] != obs.shape[1:]:
+            raise ValueError(
+                f"a flat network built for {self.entities} entities got observations {tuple(obs.shape)} "
+                f"and goals {tuple(goal.shape)}; an 'mlp' switch ties the agent to its training entity count"
+            )
+        return obs.flatten(1), goal.flatten(1)
+
+
+class FlatEntityActor(_FlatEntityNet):
+    """``Actor`` on flattened entity arrays (``EITConfig.actor = "mlp"``)."""
+
+    def __init__(self, entities: int, feature_dim: int, action_dim: int, hidden: int, depth: int):
+        super().__init__(entities, feature_dim)
+        dim = entities * feature_dim
+        self.actor = Actor(dim, dim, action_dim, hidden=hidden, depth=depth)
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.actor(*self.flatten(obs, goal))
+
+
+class FlatEntityValue(_FlatEntityNet):
+    """``ValueNet`` on flattened entity arrays (``EITConfig.value_networks = "mlp"``)."""
+
+    def __init__(self, entities: int, feature_dim: int, hidden: int, depth: int):
+        super().__init__(entities, feature_dim)
+        dim = entities * feature_dim
+        self.value = ValueNet(dim, dim, hidden=hidden, depth=depth)
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.value(*self.flatten(obs, goal))
+
+
+class FlatEntityTwinQ(_FlatEntityNet):
+    """``TwinQ`` on flattened entity arrays (``EITConfig.value_networks = "mlp"``)."""
+
+    def __init__(self, entities: int, feature_dim: int, action_dim: int, hidden: int, depth: int):
+        super().__init__(entities, feature_dim)
+        dim = entities * feature_dim
+        self.twin_q = TwinQ(dim, dim, action_dim, hidden=hidden, depth=depth)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        obs, goal = self.flatten(obs, goal)
+        return self.twin_q(obs, action, goal)
+
+    def q1(self, obs: torch.Tensor, action: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        obs, goal = self.flatten(obs, goal)
+        return self.twin_q.q1(obs, action, goal)
