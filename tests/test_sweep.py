@@ -306,6 +306,9 @@ overrides = {SMALL.replace("{ ", '{ agent = "hiql", subgoal_steps = 5, ')}
     page = (tmp_path / "pages/tiny.md").read_text()
     assert "## Factoredness" in page and "## Generalisation over object counts" in page
     assert "EC-SGIQL: cubes at their goal (%)" in page and "from the checkpoints at 10 updates" in page
+    # the first episode on the untrained count is kept beside the page and linked
+    assert (tmp_path / "pages/tiny/videos/generalisation/ec-sgiql-seed_0-objects_2.mp4").is_file()
+    assert "EC-SGIQL, seed 0, objects: [2](tiny/videos/generalisation/ec-sgiql-seed_0-objects_2.mp4)" in page
     for figure in ("factoredness.png", "generalisation.png"):
         assert (tmp_path / "pages/tiny" / figure).read_bytes()[:4] == b"\x89PNG"
     assert experiment.methods["ec-iql"].from_method == "ec-sgiql"

@@ -9,7 +9,8 @@ CSVs (``final.csv``, ``curve.csv``, ...) hold the same numbers.
 Videos live in the runs directory, outside git. The final video of one finished seed per method is
 copied beside the page (``<assets>/videos/``, at most ``VIDEO_LIMIT`` bytes, written once: a finished
 run's video never changes), so the committed page links a video that a fresh clone has too; videos of
-runs still unfinished are linked where they are, for this machine only.
+runs still unfinished are linked where they are, for this machine only. A generalisation experiment
+also keeps one episode on an object count its agent was not trained on.
 """
 
 from __future__ import annotations
@@ -434,12 +435,46 @@ def _generalisation_section(summary: ExperimentSummary, paper: PaperResults, ass
          for row in r.get("generalisation", []) if "checkpoint_step" in row}
     )  # fmt: skip
     where = f", from the checkpoints at {' / '.join(f'{s:,}' for s in steps)} updates" if steps else ""
+    videos = [_generalisation_videos(m, assets, link) for m, _ in measured]
+    videos = "".join(f"- {line}\n" for line in videos if line)
     return (
         "## Generalisation over object counts\n\n"
         f"The same weights evaluated on other object counts ({name}{where}).\n\n"
         + md_table(header, rows)
         + f"\n![generalisation]({link(figure)})\n"
+        + (f"\nFirst episode per object count:\n\n{videos}" if videos else "")
     )
+
+
+def _generalisation_videos(method: MethodSummary, assets: Path, link) -> str:
+    """Links to the first generalisation episode per object count of the method's first finished seed.
+    One episode, of the first count the method was not trained on, is copied beside the page once (so
+    a fresh clone has it); the others live in the runs directory and are linked on this machine only."""
+    folder = assets / "videos" / "generalisation"
+    for r in sorted(method.results, key=lambda r: r["seed"]):
+        if not r.get("done") or not r.get("generalisation"):
+            continue
+        seed, extras = r["seed"], Path(r.get("run_dir", "")) / "extras" / method.name
+        counts = [row["objects"] for row in r["generalisation"]]
+        episodes = {n: sorted((extras / f"objects_{n}").glob("*.mp4")) for n in counts}
+        trained_env = r.get("env_id") or "?"
+        untrained = [row["objects"] for row in r["generalisation"] if not row["env_id"].endswith(trained_env)]
+        if not any(folder.glob(f"{method.name}-seed_*-objects_*.mp4")):
+            for n in untrained:
+                if episodes[n] and episodes[n][0].stat().st_size <= VIDEO_LIMIT:
+                    folder.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(episodes[n][0], folder / f"{method.name}-seed_{seed}-objects_{n}.mp4")
+                    break
+        links = []
+        for n, local in episodes.items():
+            kept = folder / f"{method.name}-seed_{seed}-objects_{n}.mp4"
+            if kept.is_file():
+                links.append(f"[{n}]({link(kept)})")
+            elif local:
+                links.append(f"[{n}]({link(local[0])}) (this machine)")
+        if links:
+            return f"{method.label}, seed {seed}, objects: " + ", ".join(links)
+    return ""
 
 
 def _video_step(path: Path) -> str:
