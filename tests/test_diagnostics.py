@@ -140,3 +140,24 @@ def test_the_subgoal_distribution_script_counts_moved_cubes_and_heights():
     assert row["modified_cubes"] == 0.5 and row["histogram"] == "1 1 0 0"
     assert row["cube_z_median"] == pytest.approx(0.2) and row["cube_z_off_table"] == 0.0
     assert row["nearest_frame_median"] == 0.5
+
+
+def test_the_per_seed_script_prints_one_row_per_evaluation(tmp_path, capsys):
+    """experiments/diagnostics/per_seed.py: the numbers the docs' per-seed tables quote, and a clear
+    error for a run without a result file."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "experiments" / "diagnostics" / "per_seed.py"
+    spec = importlib.util.spec_from_file_location("per_seed", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    (tmp_path / "gciql").mkdir()
+    evaluations = [{"step": 2500, "success": 0.1, "interaction_rate": 0.0}, {"step": 5000, "success": 0.45}]
+    (tmp_path / "gciql" / "seed_2.json").write_text(json.dumps({"evaluations": evaluations}))
+    module.main([str(tmp_path), "gciql/2", "--keys", "success,interaction_rate"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[2:] == ["| gciql/2 | 2,500 | 10 | 0.00 |", "| gciql/2 | 5,000 | 45 | - |"]
+    with pytest.raises(SystemExit, match="expected METHOD/SEED with a result file"):
+        module.main([str(tmp_path), "gciql/0"])
