@@ -455,10 +455,12 @@ def _generalisation_videos(method: MethodSummary, assets: Path, link) -> str:
         if not r.get("done") or not r.get("generalisation"):
             continue
         seed, extras = r["seed"], Path(r.get("run_dir", "")) / "extras" / method.name
-        counts = [row["objects"] for row in r["generalisation"]]
-        episodes = {n: sorted((extras / f"objects_{n}").glob("*.mp4")) for n in counts}
         trained_env = r.get("env_id") or "?"
-        untrained = [row["objects"] for row in r["generalisation"] if not row["env_id"].endswith(trained_env)]
+        episodes, untrained = {}, []  # per object count: its videos; the counts it was not trained on
+        for row in r["generalisation"]:
+            episodes[row["objects"]] = sorted((extras / f"objects_{row['objects']}").glob("*.mp4"))
+            if not row["env_id"].endswith(trained_env):
+                untrained.append(row["objects"])
         if not any(folder.glob(f"{method.name}-seed_*-objects_*.mp4")):
             for n in untrained:
                 if episodes[n] and episodes[n][0].stat().st_size <= VIDEO_LIMIT:
