@@ -172,6 +172,36 @@ def test_mlp_value_networks_switch_gives_ec_iql_gciqls_v_and_q():
         EITConfig(value_networks="mlp", critic_action="token")
 
 
+@pytest.mark.parametrize(
+    ("switch", "flat_value", "flat_critic"), [("mlp_v", True, False), ("mlp_q", False, True)]
+)
+def test_value_networks_switch_splits_v_from_q(switch, flat_value, flat_critic):
+    """``eit.value_networks`` mlp_v / mlp_q: one of V and Q is GCIQL's MLP, the other the EIT; both train
+    through the same update, and the EIT critic's switches are refused only when Q is the MLP."""
+    from hecrl_agents.eit import EITTwinQ, EITValue
+    from hecrl_agents.iql import IQLConfig
+    from hecrl_agents.networks import FlatEntityTwinQ, FlatEntityValue
+
+    eit = EITConfig(embed_dim=32, heads=4, hidden_dim=64, value_networks=switch)
+    agent = ECIQL(
+        (3, 5), 2, ObsNormalizer(np.zeros(5), np.ones(5)), IQLConfig(hidden_dim=32, num_layers=2), eit=eit
+    )
+    assert isinstance(agent.value, FlatEntityValue if flat_value else EITValue)
+    assert isinstance(agent.critic, FlatEntityTwinQ if flat_critic else EITTwinQ)
+    nets = (agent.value, agent.critic)
+    trainable = [[p for p in net.parameters() if p.requires_grad] for net in nets]
+    before = [[p.detach().clone() for p in ps] for ps in trainable]
+    for _ in range(3):  # the EIT critic's zero-initialised AdaLN passes no gradient to all of it at first
+        agent.update(_batch())
+    for old, ps in zip(before, trainable, strict=True):
+        assert any(not torch.equal(b, p) for b, p in zip(old, ps, strict=True))
+    if flat_critic:
+        with pytest.raises(ValueError, match="no EIT critic for eit.critic_init"):
+            EITConfig(value_networks=switch, critic_init="open")
+    else:
+        assert EITConfig(value_networks=switch, critic_init="open").critic_init == "open"
+
+
 def test_cosine_schedule_matches_the_spec_table():
     sch = CosineSchedule(10)
     betas = [0.0279, 0.0755, 0.1244, 0.1772, 0.2373, 0.3099, 0.4040, 0.5370, 0.7438, 0.999]

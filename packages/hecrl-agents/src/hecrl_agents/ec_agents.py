@@ -113,12 +113,9 @@ class ECIQL(GCIQL):
             self.actor = FlatEntityActor(m, f, a, **size)
         else:
             self.actor = EITActor(f, a, self.eit)
-        if self.eit.value_networks == "mlp":  # a diagnosis switch: GCIQL's V and Q
-            self.value = FlatEntityValue(m, f, **size)
-            self.critic = FlatEntityTwinQ(m, f, a, **size)
-        else:
-            self.value = EITValue(f, self.eit)
-            self.critic = EITTwinQ(f, a, self.eit)
+        # value_networks, a diagnosis switch: GCIQL's V and / or Q in place of the EITs
+        self.value = FlatEntityValue(m, f, **size) if self.eit.flat_value else EITValue(f, self.eit)
+        self.critic = FlatEntityTwinQ(m, f, a, **size) if self.eit.flat_critic else EITTwinQ(f, a, self.eit)
         self._build_extra(f, {})
 
     def prepare(self, x) -> torch.Tensor:

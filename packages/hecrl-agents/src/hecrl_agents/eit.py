@@ -66,20 +66,32 @@ class EITConfig:
     of iql.hidden_dim x iql.num_layers) on the flattened entity arrays, so the agent is EC-IQL's V and Q
     with a flat policy, and is tied to its training entity count. A diagnosis switch (docs/results.md,
     "Which network holds the policy back"), not the paper's setting."""
-    value_networks: Literal["eit", "mlp"] = "eit"
+    value_networks: Literal["eit", "mlp", "mlp_v", "mlp_q"] = "eit"
     """V and Q. eit (the paper's): EITs over the entity tokens. mlp: GCIQL's V and twin Q (MLPs of
     iql.hidden_dim x iql.num_layers with LayerNorm) on the flattened entity arrays, so the agent is
-    GCIQL's value networks under EC-IQL's policy, tied to its training entity count. A diagnosis
-    switch (docs/results.md, "Which network holds EC-IQL back"), not the paper's setting; the critic_*
-    switches shape the EIT Q and need their defaults here."""
+    GCIQL's value networks under EC-IQL's policy, tied to its training entity count. mlp_v: GCIQL's V
+    with the EIT Q; mlp_q: the EIT V with GCIQL's twin Q (which of the two holds EC-IQL back). Diagnosis
+    switches (docs/results.md, "Which network holds EC-IQL back"), not the paper's setting; the critic_*
+    switches shape the EIT Q and need their defaults when Q is an MLP."""
+
+    @property
+    def flat_value(self) -> bool:
+        """V is GCIQL's MLP (``value_networks`` mlp or mlp_v)."""
+        return self.value_networks in ("mlp", "mlp_v")
+
+    @property
+    def flat_critic(self) -> bool:
+        """Q is GCIQL's twin MLP (``value_networks`` mlp or mlp_q)."""
+        return self.value_networks in ("mlp", "mlp_q")
 
     def __post_init__(self) -> None:
         defaults = {"critic_init": "zero", "critic_action": "adaln", "critic_head_norm": True}
         changed = [name for name, default in defaults.items() if getattr(self, name) != default]
-        if self.value_networks == "mlp" and changed:
+        if self.flat_critic and changed:
             raise ValueError(
-                f"eit.value_networks='mlp' has no EIT critic for {', '.join('eit.' + n for n in changed)} to "
-                "shape; leave them at their defaults or use value_networks='eit'"
+                f"eit.value_networks={self.value_networks!r} has no EIT critic for "
+                f"{', '.join('eit.' + n for n in changed)} to shape; leave them at their defaults or use "
+                "value_networks='eit' or 'mlp_v'"
             )
         if self.critic_action == "token" and self.critic_init != "zero":
             raise ValueError(

@@ -94,7 +94,7 @@ class TwinQ(nn.Module):
 
 class _FlatEntityNet(nn.Module):
     """Entity arrays (B, M, F) flattened to (B, M * F) for a flat network inside an entity-centric agent
-    (the diagnosis switches ``EITConfig.actor`` and ``EITConfig.value_networks`` = "mlp"), so it takes
+    (the diagnosis switches ``EITConfig.actor`` and ``EITConfig.value_networks``), so it takes
     only the M it was built for."""
 
     def __init__(self, entities: int, feature_dim: int):
@@ -123,7 +123,7 @@ class FlatEntityActor(_FlatEntityNet):
 
 
 class FlatEntityValue(_FlatEntityNet):
-    """``ValueNet`` on flattened entity arrays (``EITConfig.value_networks = "mlp"``)."""
+    """``ValueNet`` on flattened entity arrays (``EITConfig.value_networks`` mlp or mlp_v)."""
 
     def __init__(self, entities: int, feature_dim: int, hidden: int, depth: int):
         super().__init__(entities, feature_dim)
@@ -135,7 +135,7 @@ class FlatEntityValue(_FlatEntityNet):
 
 
 class FlatEntityTwinQ(_FlatEntityNet):
-    """``TwinQ`` on flattened entity arrays (``EITConfig.value_networks = "mlp"``)."""
+    """``TwinQ`` on flattened entity arrays (``EITConfig.value_networks`` mlp or mlp_q)."""
 
     def __init__(self, entities: int, feature_dim: int, action_dim: int, hidden: int, depth: int):
         super().__init__(entities, feature_dim)
