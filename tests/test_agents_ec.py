@@ -107,6 +107,33 @@ def test_token_critic_sees_state_goal_and_action_from_the_start_and_stays_invari
         EITConfig(critic_action="token", critic_init="open")
 
 
+def test_head_critic_takes_the_action_beside_the_eits_summary_and_stays_invariant():
+    """``eit.critic_action=head``: Q's encoder has V's plain blocks over (s, g) alone and the embedded
+    action joins its summary at the head, so Q varies with s, a and g from initialisation, its blocks
+    have no action modulation, and Q stays permutation invariant."""
+    config = EITConfig(embed_dim=32, heads=4, hidden_dim=64, critic_action="head")
+    _, _, critic, _ = _networks(config)
+    s, g, a = torch.randn(6, 3, 7), torch.randn(6, 3, 7), torch.rand(6, 3) * 2 - 1
+    q = critic(s, a, g)
+    assert q.shape == (2, 6)
+    assert not torch.allclose(q, q[:, :1].expand_as(q)), "s and g reach Q at initialisation"
+    assert not torch.allclose(critic(s, -a, g), q), "the action reaches Q at initialisation"
+    assert not torch.allclose(critic(s, a, torch.randn(6, 3, 7)), q), "the goal reaches Q at initialisation"
+    perm = torch.randperm(3)
+    torch.testing.assert_close(critic(s[:, perm], a, g[:, torch.randperm(3)]), q, atol=1e-5, rtol=1e-5)
+    first = critic.critics[0]
+    assert first.head[0].in_features == 2 * config.embed_dim
+    encoder = first.encoder
+    assert all(b.modulation is None for b in (encoder.self1, encoder.cross, encoder.self2, encoder.aggregate))
+    a = a.clone().requires_grad_(True)
+    z = encoder(s, g)
+    (grad,) = torch.autograd.grad(first.head(torch.cat([z, first.action_embedding(a)], -1)).sum(), a)
+    assert grad.abs().sum() > 0
+    torch.testing.assert_close(first(s, a, g), q[0], atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match="critic_init"):
+        EITConfig(critic_action="head", critic_init="open")
+
+
 def test_critic_head_norm_switch_gives_q_the_value_heads_shape():
     """``eit.critic_head_norm=false``: Q's head is V's (no LayerNorm after each GELU); the default keeps
     the reference's three, and checkpoints of either load only into the same shape."""

@@ -10,7 +10,8 @@ added (view 0 first).
 Layer order (V and pi): proj -> Self -> Cross(goal) -> Self -> Agg (a learned query token attends over
 the entities) -> LayerNorm -> MLP head. Q conditions every block on the action by AdaLN (shift, scale
 and gate from an action embedding; zero-initialised, so Q starts constant); ``critic_action='token'``
-makes the action one more token instead (not the paper's). See docs/agents.md.
+makes the action one more token instead, ``'head'`` feeds it to Q's head beside V's (s, g) summary
+(neither is the paper's). See docs/agents.md.
 """
 
 from __future__ import annotations
@@ -50,11 +51,13 @@ class EITConfig:
     identity and Q(s, a, g) starts constant. open: the gates' biases start at 1, so Q's blocks start as
     V's plain pre-norm blocks (s and g reach Q from the first update); the action still enters through
     zero-initialised weights. A diagnosis switch (docs/results.md), not the paper's setting."""
-    critic_action: Literal["adaln", "token"] = "adaln"
+    critic_action: Literal["adaln", "token", "head"] = "adaln"
     """How the action enters Q. adaln (the reference): AdaLN modulation of every block (``critic_init``).
     token: the embedded action is one more token beside the state's entities, and Q's blocks are V's
-    plain ones, so s, g and a all reach Q from the first update. Not the paper's setting: the
-    faster-learning critic of docs/results.md ("A critic that learns at V's pace")."""
+    plain ones, so s, g and a all reach Q from the first update (docs/results.md, "A critic that learns
+    at V's pace"). head: Q's encoder is V's, an EIT of (s, g) alone, and the embedded action joins its
+    (s, g) summary at the head's input, so Q's dependence on the action is an MLP's (docs/results.md,
+    "Can an entity-centric critic learn which action is better"). token and head are not the paper's."""
     critic_head_norm: bool = True
     """Q's head: [Linear -> GELU -> LayerNorm] x 3 -> Linear (true, the reference's, as in its MLP
     critics) or V's head without the LayerNorms (false). A diagnosis switch, not the paper's setting: the
@@ -93,10 +96,11 @@ class EITConfig:
                 f"{', '.join('eit.' + n for n in changed)} to shape; leave them at their defaults or use "
                 "value_networks='eit' or 'mlp_v'"
             )
-        if self.critic_action == "token" and self.critic_init != "zero":
+        if self.critic_action != "adaln" and self.critic_init != "zero":
             raise ValueError(
-                f"eit.critic_init={self.critic_init!r} sets the AdaLN gates, which eit.critic_action='token' "
-                "does not have; leave critic_init at 'zero' or use critic_action='adaln'"
+                f"eit.critic_init={self.critic_init!r} sets the AdaLN gates, which "
+                f"eit.critic_action={self.critic_action!r} does not have; leave critic_init at 'zero' or use "
+                "critic_action='adaln'"
             )
 
 
@@ -337,21 +341,26 @@ class EITActor(nn.Module):
 
 
 class EITCritic(nn.Module):
-    """Q(s, a, g), shape (B,): the action conditions every block by AdaLN (the reference), or joins the
-    state's entities as one more token (``critic_action='token'``)."""
+    """Q(s, a, g), shape (B,): the action conditions every block by AdaLN (the reference), joins the
+    state's entities as one more token (``critic_action='token'``), or joins the EIT's (s, g) summary at
+    the head (``critic_action='head'``)."""
 
     def __init__(self, feature_dim: int, action_dim: int, config: EITConfig):
         super().__init__()
         d, hidden = config.embed_dim, config.hidden_dim
-        self.action_as_token = config.critic_action == "token"
+        self.action_input = config.critic_action
         self.action_embedding = nn.Sequential(nn.Linear(action_dim, hidden), nn.GELU(), nn.Linear(hidden, d))
-        self.encoder = EITEncoder(feature_dim, config, adaln=not self.action_as_token)
-        self.head = _head(d, hidden, 1, layer_norm=config.critic_head_norm)
+        self.encoder = EITEncoder(feature_dim, config, adaln=self.action_input == "adaln")
+        head_in = 2 * d if self.action_input == "head" else d
+        self.head = _head(head_in, hidden, 1, layer_norm=config.critic_head_norm)
 
     def forward(self, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         action = self.action_embedding(a)
-        if self.action_as_token:
+        if self.action_input == "token":
             return self.head(self.encoder(s, g, extra_token=action)).squeeze(-1)
+        if self.action_input == "head":
+            z = self.encoder(s, g)
+            return self.head(torch.cat([z, action.to(z.dtype)], dim=-1)).squeeze(-1)
         return self.head(self.encoder(s, g, cond=action)).squeeze(-1)
 
 
