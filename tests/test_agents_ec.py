@@ -84,10 +84,10 @@ def test_open_critic_init_starts_q_as_a_function_of_state_and_goal():
         assert block.modulation.weight.grad.abs().sum() > 0  # the action's weights learn from update 1
 
 
-def test_token_critic_sees_state_goal_and_action_from_the_start_and_stays_invariant():
-    """``eit.critic_action=token``: the action is one more token, so Q is a function of s, a and g at
-    initialisation (the reference's AdaLN-Zero Q is constant there) and stays permutation invariant."""
-    config = EITConfig(embed_dim=32, heads=4, hidden_dim=64, critic_action="token")
+def _critic_sees_s_a_g_and_is_invariant(critic_action: str):
+    """A twin EIT critic with ``critic_action``, its inputs and Q: checks that Q varies with s, a and g
+    at initialisation and is invariant to the entities' order."""
+    config = EITConfig(embed_dim=32, heads=4, hidden_dim=64, critic_action=critic_action)
     _, _, critic, _ = _networks(config)
     s, g, a = torch.randn(6, 3, 7), torch.randn(6, 3, 7), torch.rand(6, 3) * 2 - 1
     q = critic(s, a, g)
@@ -97,41 +97,36 @@ def test_token_critic_sees_state_goal_and_action_from_the_start_and_stays_invari
     assert not torch.allclose(critic(s, a, torch.randn(6, 3, 7)), q), "the goal reaches Q at initialisation"
     perm = torch.randperm(3)
     torch.testing.assert_close(critic(s[:, perm], a, g[:, torch.randperm(3)]), q, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="critic_init"):
+        EITConfig(critic_action=critic_action, critic_init="open")
+    return config, critic, (s, a, g), q
+
+
+def test_token_critic_sees_state_goal_and_action_from_the_start_and_stays_invariant():
+    """``eit.critic_action=token``: the action is one more token, so Q is a function of s, a and g at
+    initialisation (the reference's AdaLN-Zero Q is constant there) and stays permutation invariant."""
+    _, critic, _, q = _critic_sees_s_a_g_and_is_invariant("token")
     q.sum().backward()
     encoder = critic.critics[0].encoder
     for block in (encoder.self1, encoder.cross, encoder.self2, encoder.aggregate):
         assert block.modulation is None
         assert block.mlp[0].weight.grad.abs().sum() > 0
     assert critic.critics[0].action_embedding[0].weight.grad.abs().sum() > 0
-    with pytest.raises(ValueError, match="critic_init"):
-        EITConfig(critic_action="token", critic_init="open")
 
 
 def test_head_critic_takes_the_action_beside_the_eits_summary_and_stays_invariant():
     """``eit.critic_action=head``: Q's encoder has V's plain blocks over (s, g) alone and the embedded
     action joins its summary at the head, so Q varies with s, a and g from initialisation, its blocks
     have no action modulation, and Q stays permutation invariant."""
-    config = EITConfig(embed_dim=32, heads=4, hidden_dim=64, critic_action="head")
-    _, _, critic, _ = _networks(config)
-    s, g, a = torch.randn(6, 3, 7), torch.randn(6, 3, 7), torch.rand(6, 3) * 2 - 1
-    q = critic(s, a, g)
-    assert q.shape == (2, 6)
-    assert not torch.allclose(q, q[:, :1].expand_as(q)), "s and g reach Q at initialisation"
-    assert not torch.allclose(critic(s, -a, g), q), "the action reaches Q at initialisation"
-    assert not torch.allclose(critic(s, a, torch.randn(6, 3, 7)), q), "the goal reaches Q at initialisation"
-    perm = torch.randperm(3)
-    torch.testing.assert_close(critic(s[:, perm], a, g[:, torch.randperm(3)]), q, atol=1e-5, rtol=1e-5)
+    config, critic, (s, a, g), q = _critic_sees_s_a_g_and_is_invariant("head")
     first = critic.critics[0]
     assert first.head[0].in_features == 2 * config.embed_dim
     encoder = first.encoder
     assert all(b.modulation is None for b in (encoder.self1, encoder.cross, encoder.self2, encoder.aggregate))
-    a = a.clone().requires_grad_(True)
     z = encoder(s, g)
-    (grad,) = torch.autograd.grad(first.head(torch.cat([z, first.action_embedding(a)], -1)).sum(), a)
-    assert grad.abs().sum() > 0
-    torch.testing.assert_close(first(s, a, g), q[0], atol=1e-6, rtol=1e-6)
-    with pytest.raises(ValueError, match="critic_init"):
-        EITConfig(critic_action="head", critic_init="open")
+    torch.testing.assert_close(
+        first.head(torch.cat([z, first.action_embedding(a)], -1)).squeeze(-1), q[0], atol=1e-6, rtol=1e-6
+    )
 
 
 def test_critic_head_norm_switch_gives_q_the_value_heads_shape():
