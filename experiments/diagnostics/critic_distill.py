@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from critic_judges import policy_actions as judged_policy_actions  # this folder's script
 from tqdm import tqdm
 
 from hecrl_agents.config import build_config
@@ -62,14 +63,9 @@ def teacher_q(teacher, s_obs: np.ndarray, a: torch.Tensor, g_obs: np.ndarray) ->
     return teacher.critic(s, a, g).min(dim=0).values
 
 
-def policy_actions(agent, pairs: ProbePairs, chunk: int = 1024) -> torch.Tensor:
-    out = []
-    for start in range(0, len(pairs.actions), chunk):
-        rows = slice(start, start + chunk)
-        with torch.no_grad():
-            s, g = agent.prepare(pairs.observations[rows]), agent.prepare(pairs.goals[rows])
-            out.append(agent.actor(s, g).float())
-    return torch.cat(out)
+def policy_actions(agent, pairs: ProbePairs) -> torch.Tensor:
+    """The actor's action at every pair's (s, g), as a float32 tensor."""
+    return torch.as_tensor(judged_policy_actions(agent, pairs), dtype=torch.float32)
 
 
 def action_mix(data: torch.Tensor, policy: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
