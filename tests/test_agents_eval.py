@@ -2,6 +2,7 @@
 videos, redrawn tasks, and workers that fail or are interrupted."""
 
 import json
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -23,6 +24,7 @@ from hecrl_agents.evaluate import evaluate
 from hecrl_agents.generalisation import factoredness
 from hecrl_agents.iql import GCIQL, IQLConfig
 from hecrl_agents.normalizer import ObsNormalizer
+from hecrl_data.eval_envs import prepare_worker_process
 
 SMALL_EIT = EITConfig(embed_dim=32, heads=4, hidden_dim=64)
 SMALL_DIFFUSER = DiffuserConfig(embed_dim=32, heads=4, layers=2, hidden_dim=64)
@@ -189,6 +191,37 @@ def _checkpoint(path: Path) -> Path:
     checkpoint.update(config=to_dict(config), env_id=PPP1, env_kwargs=STATE, encoder=None, step=0)
     torch.save(checkpoint, path)
     return path
+
+
+def _worker_until_signalled(ready) -> None:
+    prepare_worker_process()
+    ready.set()
+    time.sleep(60)
+
+
+def test_a_sigterm_ends_a_forked_worker_quietly_not_with_its_parents_handler():
+    """A trainer's SIGTERM handler raises KeyboardInterrupt; a worker forked from it must not inherit it,
+    or a job stopped as a whole (a scheduler, ``kill`` of every process) prints a traceback per worker."""
+    context = multiprocessing.get_context("fork")
+    ready = context.Event()
+
+    def raising(signum, frame):
+        raise KeyboardInterrupt(signum)
+
+    before = signal.signal(signal.SIGTERM, raising)
+    try:
+        worker = context.Process(target=_worker_until_signalled, args=(ready,))
+        worker.start()
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    try:
+        assert ready.wait(30), "the worker did not start"
+        os.kill(worker.pid, signal.SIGTERM)
+        worker.join(30)
+        assert worker.exitcode == -signal.SIGTERM  # killed by the signal, not exit code 1 from a raise
+    finally:
+        if worker.is_alive():
+            worker.kill()
 
 
 @pytest.mark.parametrize("kill", [signal.SIGINT, signal.SIGKILL], ids=["ctrl-c", "kill"])

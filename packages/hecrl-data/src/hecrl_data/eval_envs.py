@@ -246,10 +246,13 @@ def make_worker_env(worker: int, env_id: str, env_kwargs: dict, plan: EpisodePla
 
 def prepare_worker_process() -> None:
     """One thread per library (the cores belong to the policy process and the other workers); Ctrl-C is
-    left to the main process, which shuts the workers down; the worker dies with its parent (Linux)."""
+    left to the main process, which shuts the workers down; SIGTERM ends a worker quietly (a forked one
+    would otherwise run its parent's handler: a trainer's, which raises, printing a traceback when a
+    scheduler or ``kill`` signals every process of a job); the worker dies with its parent (Linux)."""
     for name in WORKER_THREAD_VARIABLES:
         os.environ[name] = "1"  # read when those libraries start their pools (Mesa's llvmpipe: first frame)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if sys.platform.startswith("linux"):
         import ctypes
 
