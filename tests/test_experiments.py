@@ -101,6 +101,7 @@ SCHEMA_ERRORS = [
         r"need an EC-SGIQL",
     ),
     (("seeds = [0, 1]", "seeds = [0, 0]"), r"seeds = \[0, 0\]: expected distinct"),
+    ((P, P + '\nfigures = ["Diag nosis"]'), r"figures \['Diag nosis'\]: names of lowercase"),
 ]
 
 
@@ -215,6 +216,47 @@ def test_index_keeps_hand_written_notes(tmp_path):
     write_index(summaries, PaperResults.empty(), index, tmp_path / "pages", 0.5)
     assert read_notes(index)["summary"].startswith("GCIQL learns here.")
     assert json.dumps(read_notes(index)).count("GCIQL learns here.") == 1
+
+
+def test_figures_split_the_learning_curves_without_touching_fingerprints(tmp_path):
+    """Diagnosis rows get a figure of their own beside the baselines named in it; the headline figure
+    keeps the paper's methods; moving a method between figures keeps its results current."""
+    from hecrl_agents.experiments import pages
+    from hecrl_agents.experiments.summary import MethodSummary
+
+    extra = '\n[methods.wide]\npreset = "smoke/gciql"\noverrides = { "iql.hidden_dim" = 64 }\n'
+    plain = load_experiment(write(tmp_path, TINY + extra, "plain.toml"))
+    baseline = TINY.replace(P, P + '\nfigures = ["main", "diagnosis"]')
+    grouped_text = baseline + extra + 'figures = ["diagnosis"]\n'
+    grouped = load_experiment(write(tmp_path, grouped_text, "grouped.toml"))
+    assert grouped.methods["wide"].figures == ["diagnosis"] and plain.methods["wide"].figures == ["main"]
+    for a, b in zip(plan_runs(plain), plan_runs(grouped), strict=True):
+        assert fingerprint(plain, a) == fingerprint(grouped, b)
+    curve = [{"seed": 0, "evaluations": [{"step": 10, "success": 0.5}, {"step": 20, "success": 0.7}]}]
+    methods = [
+        MethodSummary(name, name.upper(), None, {}, curve, figures=tuple(grouped.methods[name].figures))
+        for name in ("gciql", "wide")
+    ]
+    summary = type("Summary", (), {"methods": methods, "metric": "success", "row": "PPP-Cube-1 (state)"})()
+    series = {m.label: m.curves("success") for m in methods}
+    assert {k: list(v) for k, v in pages.curve_figures(summary, series).items()} == {
+        "main": ["GCIQL"],
+        "diagnosis": ["GCIQL", "WIDE"],
+    }
+    colors = pages.figure_colors(pages.curve_figures(summary, series))
+    assert colors == {"GCIQL": "C0", "WIDE": "C1"}  # GCIQL keeps its colour in the diagnosis figure
+    assets = tmp_path / "pages" / "exp"
+    text = pages._curve_section(summary, assets, lambda path: path.name, 0.5)
+    assert (assets / "curve.png").is_file() and (assets / "curve-diagnosis.png").is_file()
+    assert "(curve.png)" in text and "(curve-diagnosis.png)" in text and "| WIDE |" in text
+
+
+def test_a_curves_mean_goes_on_over_the_seeds_that_went_further():
+    from hecrl_agents.experiments.plots import partial_mean
+
+    curves = [{10: 0.0, 20: 0.2}, {10: 0.0, 20: 0.4, 30: 0.6, 40: 0.9}, {10: 0.2, 20: 0.6, 30: 0.8}]
+    assert partial_mean(curves, after=20) == {30: pytest.approx(0.7)}  # at 40 only one seed: no mean
+    assert partial_mean(curves[:1], after=10) == {}
 
 
 def test_seeds_stopped_at_different_updates_are_compared_at_their_common_budget():

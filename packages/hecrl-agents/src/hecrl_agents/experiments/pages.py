@@ -219,6 +219,33 @@ def _budget_section(summary: ExperimentSummary) -> str:
     return f"## Budget\n\n{BUDGET_NOTE}\n\n" + md_table(BUDGET_HEADER, rows)
 
 
+def curve_figures(summary: ExperimentSummary, series: dict) -> dict[str, dict]:
+    """Figure name -> the series it draws: "main" (the headline) first, then each other name of the
+    methods' ``figures`` in order of appearance. A method may be in several (a baseline beside the
+    diagnosis rows that vary it); the tables below the figures list every method."""
+    groups: dict[str, dict] = {"main": {}}
+    for method in summary.methods:
+        if method.label in series:
+            for group in method.figures:
+                groups.setdefault(group, {})[method.label] = series[method.label]
+    return {group: members for group, members in groups.items() if members}
+
+
+def figure_colors(figures: dict[str, dict]) -> dict[str, str]:
+    """One colour per method across the figures (a baseline looks the same in each), C0-C9, never two
+    alike in one figure while it has 10 or fewer methods."""
+    colors: dict[str, str] = {}
+    palette = [f"C{i}" for i in range(10)]
+    for members in figures.values():
+        taken = {colors[label] for label in members if label in colors}
+        for label in members:
+            if label not in colors:
+                free = [c for c in palette if c not in taken] or palette
+                colors[label] = free[0]
+                taken.add(free[0])
+    return colors
+
+
 def _curve_section(summary: ExperimentSummary, assets: Path, link, threshold: float) -> str:
     metric = summary.metric
     series = {m.label: m.curves(metric) for m in summary.methods}
@@ -226,7 +253,14 @@ def _curve_section(summary: ExperimentSummary, assets: Path, link, threshold: fl
     if not series:
         return ""
     name = METRIC_NAMES.get(metric, metric)
-    figure = plots.curve_plot(series, assets / "curve.png", name, f"{summary.row}: {name} against updates")
+    images = []
+    figures = curve_figures(summary, series)
+    colors = figure_colors(figures)
+    for group, members in figures.items():
+        file = "curve.png" if group == "main" else f"curve-{group}.png"
+        title = f"{summary.row}: {name} against updates" + ("" if group == "main" else f" ({group})")
+        figure = plots.curve_plot(members, assets / file, name, title, colors)
+        images.append(f"![{name} against updates{'' if group == 'main' else f', {group}'}]({link(figure)})")
     steps = sorted({s for curves in series.values() for c in curves for s in c})
     rows, csv_rows = [], []
     for step in steps:
@@ -255,10 +289,9 @@ def _curve_section(summary: ExperimentSummary, assets: Path, link, threshold: fl
         result = updates_to_threshold([{s: v / 100 for s, v in c.items()} for c in curves], threshold)
         crossing_rows.append([label, result.text()])
     return (
-        "## Learning curves\n\n"
-        f"![{name} against updates]({link(figure)})\n\n"
-        "Mean over seeds, band ± 1 std (where every seed has an evaluation), "
-        "thin lines: single seeds, each to its last evaluation. "
+        "## Learning curves\n\n" + "\n\n".join(images) + "\n\n"
+        "Mean over seeds, band ± 1 std (where every seed has an evaluation; dashed on: the mean of the "
+        "two or more seeds that went further), thin lines: single seeds, each to its last evaluation. "
         f"As CSV: [curve.csv]({assets.name}/curve.csv)\n\n"
         + md_table(["updates", *series], rows)
         + f"\nUpdates until the mean over seeds first reaches {threshold:.0%} "

@@ -1,7 +1,8 @@
 """The report's figures (matplotlib, written as PNG without a display).
 
 - ``curve_plot``: success against updates per method, the mean over seeds with a ± 1 std band over the
-  updates every seed reached, and each seed as a thin line to its own last evaluation;
+  updates every seed reached (dashed on where two or more seeds went further), and each seed as a thin
+  line to its own last evaluation;
 - ``generalisation_plot``: success against the object count, ± 1 std, the paper's means dashed;
 - ``factoredness_plot``: the share of subgoals that modify 0, 1, 2, ... cubes, per method;
 - ``training_plot``: the logged training scalars (losses, values), one panel each.
@@ -33,12 +34,21 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def curve_plot(series: dict[str, list[dict[int, float]]], path: Path, ylabel: str, title: str) -> Path:
-    """``series``: method label -> one {updates: value} per seed."""
+def curve_plot(
+    series: dict[str, list[dict[int, float]]],
+    path: Path,
+    ylabel: str,
+    title: str,
+    colors: dict[str, str] | None = None,
+) -> Path:
+    """``series``: method label -> one {updates: value} per seed; ``colors``: label -> matplotlib colour
+    (default: C0, C1, ... in order). The mean is solid with a ± 1 std band over the updates every seed
+    reached, and goes on dashed over the later updates that two or more seeds reached (runs in progress
+    stop at different updates), so a seed that stopped early does not end its method's curve there."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for i, (label, curves) in enumerate(series.items()):
-        color = f"C{i % 10}"
+        color = (colors or {}).get(label, f"C{i % 10}")
         steps = common_steps(curves)
         if not steps:
             continue
@@ -52,6 +62,11 @@ def curve_plot(series: dict[str, list[dict[int, float]]], path: Path, ylabel: st
         )
         if len(curves) > 1:
             ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+        later = partial_mean(curves, after=steps[-1])
+        if later:
+            ax.plot(
+                [steps[-1], *later], [mean[-1], *later.values()], color=color, linestyle="--", linewidth=1.2
+            )
     ax.set_xlabel("gradient updates")
     ax.set_ylabel(ylabel)
     if "%" in ylabel:
@@ -60,6 +75,19 @@ def curve_plot(series: dict[str, list[dict[int, float]]], path: Path, ylabel: st
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+def partial_mean(curves: list[dict[int, float]], after: int) -> dict[int, float]:
+    """The mean over the seeds evaluated at each update past ``after``, while two or more were."""
+    if len(curves) < 2:
+        return {}
+    later: dict[int, float] = {}
+    for step in sorted({s for c in curves for s in c if s > after}):
+        values = [c[step] for c in curves if step in c]
+        if len(values) < 2:
+            break
+        later[step] = float(np.mean(values))
+    return later
 
 
 def training_plot(series: dict[str, dict[str, list[dict[int, float]]]], path: Path, title: str) -> Path:

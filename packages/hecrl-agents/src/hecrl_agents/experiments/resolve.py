@@ -14,6 +14,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +44,7 @@ from hecrl_agents.experiments.schema import (
 
 SUBGOAL_AGENTS = ("hiql", "ec-sgiql")  # agents whose first subgoal the factoredness extra measures
 VARIANTS = ("ours", "max-value", "random-sample", "ec-iql")  # hecrl_agents.evaluate.VARIANTS
+FIGURE_NAME = re.compile(r"[a-z0-9][a-z0-9-]*")  # a method's learning-curve figures: curve[-NAME].png
 # TrainConfig keys that do not change what a run computes (left out of its fingerprint); the matmul
 # precision, like compiling, is the machine's choice (hecrl_agents.precision) and changes only rounding
 MACHINE_KEYS = ("dataset", "out", "device", "compile", "log_every", "videos_at")  # videos_at: no metric
@@ -189,6 +191,7 @@ def fingerprint(experiment: Experiment, run: Run, config: dict | None = None) ->
     for method in methods.values():
         method.pop("label")
         method.pop("paper")
+        method.pop("figures")
         if not method["curve"]:
             method.pop("curve")  # hashed only when set: results from before the key stay current
     evaluation = dataclasses.asdict(experiment.evaluation)
@@ -330,6 +333,9 @@ def _encoder_model(experiment: Experiment, recipe_name: str) -> str | None:
 
 def _check_method(experiment: Experiment, name: str, method: Method, targets: list[Target]) -> None:
     where = f"methods.{name}"
+    bad_figures = [f for f in method.figures if not FIGURE_NAME.fullmatch(str(f))]
+    if bad_figures:
+        _fail(experiment, where, f"figures {bad_figures}: names of lowercase letters, digits and '-'")
     unknown = [e for e in method.extras if e not in EXTRAS]
     if unknown:
         _fail(experiment, where, f"extras {unknown}: expected some of {EXTRAS}")

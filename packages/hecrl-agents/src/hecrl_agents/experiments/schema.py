@@ -132,6 +132,10 @@ class Method:
     paper's EC-IQL is this: EC-SGIQL's checkpoints with the subgoals off (spec/agents.md, 1)."""
     paper: dict = field(default_factory=dict)
     """Paper table -> method name in the paper's results (main = "EC-SGIQL", ablation = "Ours")."""
+    figures: list[str] = field(default_factory=lambda: ["main"])
+    """The report's learning-curve figures that draw this method: "main" (the page's headline figure)
+    and any other name (a figure of its own, e.g. "diagnosis" for rows that are not the paper's, beside
+    the baselines they vary). Presentation only: not part of a run's fingerprint."""
 
 
 @dataclass

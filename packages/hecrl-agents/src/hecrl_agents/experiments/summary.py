@@ -55,6 +55,8 @@ class MethodSummary:
     variant: str | None
     paper: dict
     results: list[dict] = field(default_factory=list)
+    figures: tuple[str, ...] = ("main",)
+    """The learning-curve figures that draw it (the experiment file's ``figures``)."""
 
     @property
     def seeds(self) -> list[int]:
@@ -238,8 +240,13 @@ def group_results(
         methods: dict[str, MethodSummary] = {}
         for r in items:
             if r["method"] not in methods:
+                spec = experiment.methods.get(r["method"]) if experiment else None
                 methods[r["method"]] = MethodSummary(
-                    r["method"], r["label"], r.get("variant"), r.get("paper", {})
+                    r["method"],
+                    r["label"],
+                    r.get("variant"),
+                    r.get("paper", {}),
+                    figures=tuple(spec.figures) if spec else ("main",),
                 )
             methods[r["method"]].results.append(r)
         ranked = sorted(
