@@ -317,6 +317,32 @@ def test_a_finished_runs_video_is_published_beside_the_page_and_survives_without
     assert pages.published_video(big, assets) is None  # too large for the repository: not copied
 
 
+def test_a_headline_method_with_no_finished_seed_publishes_its_furthest_video_until_one_finishes(tmp_path):
+    from hecrl_agents.experiments import pages
+    from hecrl_agents.experiments.summary import MethodSummary
+
+    def run(seed, done, step):
+        video = tmp_path / "runs" / f"seed_{seed}" / "eval" / f"step_{step}" / "episode_000.mp4"
+        video.parent.mkdir(parents=True, exist_ok=True)
+        video.write_bytes(b"mp4 %d %d" % (seed, step))
+        relative = str(video.relative_to(video.parents[2]))
+        return {"seed": seed, "done": done, "run_dir": str(video.parents[2]), "videos": [relative],
+                "budget": {"updates": step}}  # fmt: skip
+
+    assets = tmp_path / "pages" / "exp"
+    unfinished = [run(0, False, 500), run(1, False, 1500)]
+    video = pages.published_video(MethodSummary("hiql", "HIQL", None, {}, unfinished), assets)
+    assert video.name == "hiql-seed_1-step_1500-unfinished.mp4" and video.read_bytes() == b"mp4 1 1500"
+    diagnosis = MethodSummary("x", "X", None, {}, [run(2, False, 900)], figures=("diagnosis",))
+    assert pages.published_video(diagnosis, assets) is None  # diagnosis rows wait for a finished seed
+    summary = type("Summary", (), {"methods": [MethodSummary("hiql", "HIQL", None, {}, unfinished)]})()
+    text = pages._video_section(summary, assets, lambda path: path.name)
+    assert "[seed 1, 1,500 updates, a run in progress](hiql-seed_1-step_1500-unfinished.mp4)" in text
+    finished = MethodSummary("hiql", "HIQL", None, {}, [*unfinished, run(2, True, 2000)])
+    assert pages.published_video(finished, assets).name == "hiql-seed_2-step_2000.mp4"
+    assert sorted(p.name for p in (assets / "videos").iterdir()) == ["hiql-seed_2-step_2000.mp4"]
+
+
 def test_published_videos_are_not_gitignored_so_a_fresh_clone_has_them():
     import shutil
     import subprocess

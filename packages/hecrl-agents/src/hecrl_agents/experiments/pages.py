@@ -519,20 +519,39 @@ def _video_step(path: Path) -> str:
 
 
 def published_video(method: MethodSummary, assets: Path) -> Path | None:
-    """The method's video beside the page: copied once from its first finished seed that has one."""
+    """The method's video beside the page, copied once: from its first finished seed that has one; for a
+    method of the headline figure with no finished seed yet, from the seed that went furthest (named
+    ``-unfinished``, replaced when a seed finishes), so each of the paper's methods can be watched."""
     folder = assets / "videos"
-    kept = sorted(folder.glob(f"{method.name}-seed_*.mp4"))
-    if kept:
-        return kept[0]
-    for r in sorted(method.results, key=lambda r: r["seed"]):
-        if not r.get("done"):
-            continue
+    finished = [v for v in sorted(folder.glob(f"{method.name}-seed_*.mp4")) if not _unfinished(v)]
+    if finished:
+        return finished[0]
+    partial = [v for v in sorted(folder.glob(f"{method.name}-seed_*.mp4")) if _unfinished(v)]
+    done = [r for r in sorted(method.results, key=lambda r: r["seed"]) if r.get("done")]
+    copied = _copy_first_video(done, method.name, folder, suffix="")
+    if copied is not None:
+        for old in partial:
+            old.unlink()
+        return copied
+    if partial or "main" not in method.figures:
+        return partial[0] if partial else None
+    furthest = sorted(method.results, key=lambda r: (-r.get("budget", {}).get("updates", 0), r["seed"]))
+    return _copy_first_video(furthest, method.name, folder, suffix="-unfinished")
+
+
+def _unfinished(video: Path) -> bool:
+    return video.stem.endswith("-unfinished")
+
+
+def _copy_first_video(results: list[dict], name: str, folder: Path, suffix: str) -> Path | None:
+    """Copy the first video (under VIDEO_LIMIT) of the first of ``results`` that has one."""
+    for r in results:
         run_dir = Path(r.get("run_dir", ""))
         for video in r.get("videos", []):
             source = run_dir / video
             if source.is_file() and source.stat().st_size <= VIDEO_LIMIT:
                 step = _video_step(Path(video))
-                target = folder / f"{method.name}-seed_{r['seed']}-step_{step}.mp4"
+                target = folder / f"{name}-seed_{r['seed']}-step_{step}{suffix}.mp4"
                 folder.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(source, target)
                 return target
@@ -543,10 +562,12 @@ def _video_section(summary: ExperimentSummary, assets: Path, link) -> str:
     kept, local = [], []
     for method in summary.methods:
         video, published_seed = published_video(method, assets), None
-        if video is not None:  # named <method>-seed_<s>-step_<n>.mp4
-            seed, _, step = video.stem.removeprefix(f"{method.name}-seed_").partition("-step_")
-            published_seed = int(seed)
-            kept.append(f"- {method.label}: [seed {seed}, {int(step):,} updates]({link(video)})")
+        if video is not None:  # named <method>-seed_<s>-step_<n>[-unfinished].mp4
+            stem = video.stem.removesuffix("-unfinished")
+            seed, _, step = stem.removeprefix(f"{method.name}-seed_").partition("-step_")
+            note = ", a run in progress" if _unfinished(video) else ""
+            published_seed = None if note else int(seed)  # a run in progress: its newer videos listed too
+            kept.append(f"- {method.label}: [seed {seed}, {int(step):,} updates{note}]({link(video)})")
         others = [(seed, path) for seed, path in method.videos() if seed != published_seed]
         if others:
             links = ", ".join(
@@ -559,7 +580,8 @@ def _video_section(summary: ExperimentSummary, assets: Path, link) -> str:
     if kept:
         out.append(
             "The final evaluation's first episode of one finished seed per method (the agent's view beside "
-            "the goal):\n\n" + "\n".join(kept) + "\n"
+            "the goal; for a method of the headline figure with no finished seed yet, the latest evaluation "
+            "of the seed that went furthest when it was copied):\n\n" + "\n".join(kept) + "\n"
         )
     if local:
         out.append(
