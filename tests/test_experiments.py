@@ -337,7 +337,7 @@ def test_a_headline_method_with_no_finished_seed_publishes_its_furthest_video_un
     assert pages.published_video(diagnosis, assets) is None  # diagnosis rows wait for a finished seed
     summary = type("Summary", (), {"methods": [MethodSummary("hiql", "HIQL", None, {}, unfinished)]})()
     text = pages._video_section(summary, assets, lambda path: path.name)
-    assert "[seed 1, 1,500 updates, a run in progress](hiql-seed_1-step_1500-unfinished.mp4)" in text
+    assert "[seed 1, 1,500 updates, unfinished run](hiql-seed_1-step_1500-unfinished.mp4)" in text
     finished = MethodSummary("hiql", "HIQL", None, {}, [*unfinished, run(2, True, 2000)])
     assert pages.published_video(finished, assets).name == "hiql-seed_2-step_2000.mp4"
     assert sorted(p.name for p in (assets / "videos").iterdir()) == ["hiql-seed_2-step_2000.mp4"]

@@ -565,8 +565,8 @@ def _video_section(summary: ExperimentSummary, assets: Path, link) -> str:
         if video is not None:  # named <method>-seed_<s>-step_<n>[-unfinished].mp4
             stem = video.stem.removesuffix("-unfinished")
             seed, _, step = stem.removeprefix(f"{method.name}-seed_").partition("-step_")
-            note = ", a run in progress" if _unfinished(video) else ""
-            published_seed = None if note else int(seed)  # a run in progress: its newer videos listed too
+            note = ", unfinished run" if _unfinished(video) else ""
+            published_seed = None if note else int(seed)  # unfinished: its newer videos listed too
             kept.append(f"- {method.label}: [seed {seed}, {int(step):,} updates{note}]({link(video)})")
         others = [(seed, path) for seed, path in method.videos() if seed != published_seed]
         if others:
