@@ -243,6 +243,8 @@ def test_figures_split_the_learning_curves_without_touching_fingerprints(tmp_pat
         "main": ["GCIQL"],
         "diagnosis": ["GCIQL", "WIDE"],
     }
+    baselines_only = {"GCIQL": series["GCIQL"]}  # the diagnosis row has no results yet: no figure for it
+    assert list(pages.curve_figures(summary, baselines_only)) == ["main"]
     colors = pages.figure_colors(pages.curve_figures(summary, series))
     assert colors == {"GCIQL": "C0", "WIDE": "C1"}  # GCIQL keeps its colour in the diagnosis figure
     assets = tmp_path / "pages" / "exp"

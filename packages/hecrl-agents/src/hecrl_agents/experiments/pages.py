@@ -221,14 +221,19 @@ def _budget_section(summary: ExperimentSummary) -> str:
 
 def curve_figures(summary: ExperimentSummary, series: dict) -> dict[str, dict]:
     """Figure name -> the series it draws: "main" (the headline) first, then each other name of the
-    methods' ``figures`` in order of appearance. A method may be in several (a baseline beside the
-    diagnosis rows that vary it); the tables below the figures list every method."""
+    methods' ``figures`` in order of appearance, where it draws a method not in "main". A method may be
+    in several (a baseline beside the diagnosis rows that vary it); the tables list every method."""
     groups: dict[str, dict] = {"main": {}}
     for method in summary.methods:
         if method.label in series:
             for group in method.figures:
                 groups.setdefault(group, {})[method.label] = series[method.label]
-    return {group: members for group, members in groups.items() if members}
+    main = set(groups["main"])
+    return {  # a figure of baselines only (its own rows have no results yet) is not drawn
+        group: members
+        for group, members in groups.items()
+        if members and (group == "main" or set(members) - main)
+    }
 
 
 def figure_colors(figures: dict[str, dict]) -> dict[str, str]:
