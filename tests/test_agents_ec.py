@@ -127,6 +127,9 @@ def test_head_critic_takes_the_action_beside_the_eits_summary_and_stays_invarian
     torch.testing.assert_close(
         first.head(torch.cat([z, first.action_embedding(a)], -1)).squeeze(-1), q[0], atol=1e-6, rtol=1e-6
     )
+    a = a.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(first(s, a, g).sum(), a)
+    assert grad.abs().sum() > 0  # the actor gets a Q gradient through the head from update 1
 
 
 def test_critic_head_norm_switch_gives_q_the_value_heads_shape():
