@@ -262,10 +262,11 @@ def _curve_section(summary: ExperimentSummary, assets: Path, link, threshold: fl
     figures = curve_figures(summary, series)
     colors = figure_colors(figures)
     for group, members in figures.items():
-        file = "curve.png" if group == "main" else f"curve-{group}.png"
-        title = f"{summary.row}: {name} against updates" + ("" if group == "main" else f" ({group})")
+        headline = group == "main"
+        file = "curve.png" if headline else f"curve-{group}.png"
+        title = f"{summary.row}: {name} against updates" + ("" if headline else f" ({group})")
         figure = plots.curve_plot(members, assets / file, name, title, colors)
-        images.append(f"![{name} against updates{'' if group == 'main' else f', {group}'}]({link(figure)})")
+        images.append(f"![{name} against updates{'' if headline else f', {group}'}]({link(figure)})")
     steps = sorted({s for curves in series.values() for c in curves for s in c})
     rows, csv_rows = [], []
     for step in steps:
