@@ -276,6 +276,30 @@ def test_seeds_stopped_at_different_updates_are_compared_at_their_common_budget(
     assert same.common_step() is None and same.final_values("success") == [0.5, 0.3]
 
 
+def test_the_per_seed_table_shows_each_seed_and_marks_the_unfinished_ones(tmp_path):
+    """The mean hides a seed that stopped early or one that alone solved tasks: one row per seed."""
+    import csv
+
+    from hecrl_agents.experiments import pages
+    from hecrl_agents.experiments.summary import MethodSummary
+
+    def result(seed, done, successes):
+        evaluations = [{"step": 2500 * (k + 1), "success": v} for k, v in enumerate(successes)]
+        return {"seed": seed, "done": done, "evaluations": evaluations}
+
+    seeds = [result(0, True, [0.1, 0.55]), result(2, False, [0.125])]
+    gciql = MethodSummary("gciql", "GCIQL", None, {}, seeds)
+    hiql = MethodSummary("hiql", "HIQL", None, {}, [{"seed": 0, "evaluations": [{"step": 2500}]}])
+    text = pages.seed_table([gciql, hiql], "success", "g", tmp_path / "seeds.csv")
+    lines = text.splitlines()
+    assert lines[0] == "| method | seed | 2,500 | 5,000 |"
+    assert lines[2:] == ["| GCIQL | 0 | 10 | 55 |", "| GCIQL | 2 (unfinished) | 12.5 | - |"]  # no HIQL row
+    with (tmp_path / "seeds.csv").open() as handle:
+        rows = list(csv.reader(handle))
+    assert rows[0] == ["method", "seed", "updates", "success"] and rows[-1] == ["GCIQL", "2", "2500", "12.5"]
+    assert pages.seed_table([hiql], "success", "g", tmp_path / "none.csv") == ""
+
+
 def test_a_finished_runs_video_is_published_beside_the_page_and_survives_without_runs(tmp_path):
     from hecrl_agents.experiments import pages
     from hecrl_agents.experiments.summary import MethodSummary

@@ -2,9 +2,10 @@
 
 ``docs/results/<experiment>.md`` holds: the setup, the final numbers in the paper's layout (one row,
 a column per method: mean ± std over seeds [stratified-bootstrap 95% interval], the paper's numbers
-underneath), the budget of every method, the learning curves (figure and table), the updates to a
-success threshold, factoredness and generalisation where measured, and links to rollout videos. The
-CSVs (``final.csv``, ``curve.csv``, ...) hold the same numbers.
+underneath), the budget of every method, the learning curves (figure, table of means and a table per
+seed), the updates to a success threshold, the offline probes, factoredness and generalisation where
+measured, and links to rollout videos. The CSVs (``final.csv``, ``curve.csv``, ``seeds.csv``, ...) hold
+the same numbers.
 
 Videos live in the runs directory, outside git. The final video of one finished seed per method is
 copied beside the page (``<assets>/videos/``, at most ``VIDEO_LIMIT`` bytes, written once: a finished
@@ -303,7 +304,26 @@ def _curve_section(summary: ExperimentSummary, assets: Path, link, threshold: fl
         + f"\nUpdates until the mean over seeds first reaches {threshold:.0%} "
         "[bootstrap 95% interval over seeds]:\n\n"
         + md_table(["method", f"updates to {threshold:.0%}"], crossing_rows)
+        + f"\nEach seed's {name} at each evaluation "
+        f"([seeds.csv]({assets.name}/seeds.csv)):\n\n"
+        + seed_table(summary.methods, metric, "g", assets / "seeds.csv")
     )
+
+
+def seed_table(methods: list[MethodSummary], key: str, fmt: str, path: Path) -> str:
+    """A row per (method, seed) and a column per evaluation of one metric, and the same as a long CSV:
+    where one seed's curve differs from the mean, or a seed stopped early, this is where it shows."""
+    curves = [(m, r, c) for m in methods for r, c in m.seed_curves(key)]
+    if not curves:
+        return ""
+    steps = sorted({s for _, _, c in curves for s in c})
+    rows, csv_rows = [], []
+    for method, result, curve in curves:
+        seed = f"{result['seed']}" + ("" if result.get("done", True) else " (unfinished)")
+        rows.append([method.label, seed, *(format(curve[s], fmt) if s in curve else "-" for s in steps)])
+        csv_rows += [[method.label, result["seed"], s, _num(v)] for s, v in sorted(curve.items())]
+    write_csv(path, ["method", "seed", "updates", key], csv_rows)
+    return md_table(["method", "seed", *(f"{s:,}" for s in steps)], rows)
 
 
 TRAINING_TAGS = (
@@ -369,6 +389,18 @@ def _probe_section(summary: ExperimentSummary, assets: Path, link) -> str:
         f"\n\n![offline probes]({link(figure)})\n\n"
         + md_table(["method", "updates", *(PROBES[k] for k in keys)], rows)
         + f"\nAs CSV: [probes.csv]({assets.name}/probes.csv)\n"
+        + _seed_probe_text(trained, assets)
+    )
+
+
+def _seed_probe_text(methods: list[MethodSummary], assets: Path) -> str:
+    key = "probe_value_rank_far"
+    table = seed_table(methods, key, ".2f", assets / "probe-seeds.csv")
+    if not table:
+        return ""
+    return (
+        f"\nEach seed's {PROBES[key]} at each evaluation "
+        f"([probe-seeds.csv]({assets.name}/probe-seeds.csv)):\n\n" + table
     )
 
 

@@ -104,9 +104,13 @@ class MethodSummary:
         return aggregate.scaled(100.0) if metric in PERCENT_METRICS else aggregate
 
     def curves(self, metric: str) -> list[dict[int, float]]:
+        return [curve for _, curve in self.seed_curves(metric)]
+
+    def seed_curves(self, metric: str) -> list[tuple[dict, dict[int, float]]]:
+        """(result, {updates: value}) per seed that has the metric; percent metrics in percent."""
         scale = 100.0 if metric in PERCENT_METRICS else 1.0
         return [
-            {int(e["step"]): float(e[metric]) * scale for e in r["evaluations"] if metric in e}
+            (r, {int(e["step"]): float(e[metric]) * scale for e in r["evaluations"] if metric in e})
             for r in self.results
             if any(metric in e for e in r["evaluations"])
         ]
