@@ -182,6 +182,50 @@ def test_a_run_stopped_while_evaluating_evaluates_first_when_resumed(dataset, tm
     assert [h["step"] for h in resumed.history] == [3]
 
 
+def test_keep_checkpoints_keeps_every_evaluation_and_the_reevaluation_script_reads_them(
+    dataset, tmp_path, capsys
+):
+    """keep_checkpoints: step_<N>.pt of each evaluation, loadable as the agent at that step (it may be
+    switched on when a run resumes); experiments/diagnostics/reevaluate.py evaluates them on more tasks,
+    the curve's own tasks first, and resumes from its CSV."""
+    import csv
+    import importlib.util
+    from pathlib import Path
+
+    run = tmp_path / "k"
+    train(dataset, run, 2, extra=["eval_every=2"])
+    assert not list((run / "checkpoints").glob("step_*.pt"))
+    trainer = train(dataset, run, 4, extra=["eval_every=2", "keep_checkpoints=true"])
+    assert sorted(p.name for p in (run / "checkpoints").glob("step_*.pt")) == ["step_4.pt"]
+    train(dataset, run, 6, extra=["eval_every=2", "keep_checkpoints=true"])
+    agent, saved = load_agent(run / "checkpoints" / "step_4.pt")
+    assert saved["step"] == 4 and [h["step"] for h in saved["history"]] == [2, 4]
+    obs = dataset.episode(0)["observations/observation"][:3]
+    np.testing.assert_array_equal(agent.act(obs, obs[::-1]), trainer.agent.act(obs, obs[::-1]))
+
+    path = Path(__file__).parents[1] / "experiments" / "diagnostics" / "reevaluate.py"
+    spec = importlib.util.spec_from_file_location("reevaluate", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out, png = tmp_path / "re.csv", tmp_path / "re.png"
+    module.main([str(run), "--episodes", "2", "--out", str(out), "--steps", "4", "--plot", str(png)])
+    module.main([str(run), "--episodes", "2", "--out", str(out)])  # step 4 is in the CSV: only step 6
+    rows = list(csv.DictReader(out.open()))
+    assert [int(r["step"]) for r in rows] == [4, 6] and png.stat().st_size > 1000
+    history = {
+        h["step"]: h["success"]
+        for h in torch.load(run / "checkpoints" / "latest.pt", weights_only=False)["history"]
+    }
+    for row in rows:  # the run evaluates 1 task (TINY), the same first task here
+        assert float(row["success_own"]) == history[int(row["step"])] == float(row["success_curve"])
+        assert int(row["episodes"]) == 2 and row["success_rest"] != ""
+    assert "1 already in" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match=r"no kept checkpoint at step\(s\) \[3\]"):
+        module.main([str(run), "--out", str(out), "--steps", "3"])
+    with pytest.raises(SystemExit, match="keep_checkpoints = true"):
+        module.main([str(tmp_path / "nothing"), "--out", str(out)])
+
+
 def test_checkpoint_loads_with_identical_actions(dataset, tmp_path):
     trainer = train(dataset, tmp_path / "c", 3)
     agent, checkpoint = load_agent(tmp_path / "c" / "checkpoints" / "latest.pt")

@@ -1,6 +1,7 @@
 """hecrl-sweep and hecrl-report end to end on a tiny experiment: local processes, submitit, Ray."""
 
 import csv
+import dataclasses
 import importlib.util
 import json
 import threading
@@ -154,6 +155,18 @@ def test_an_interrupted_run_resumes_and_keeps_its_clock(tmp_path, shared_data):
     more_episodes.write_text(more_episodes.read_text().replace("episodes = 1\n", "episodes = 2\n"))
     with pytest.raises(ExperimentError, match=r"eval.episodes 1 -> 2\); its curve would mix them"):
         run_job(job(tmp_path, more_episodes, shared_data))
+
+
+def test_keep_checkpoints_keeps_every_evaluation_and_changes_no_result(tmp_path, shared_data):
+    """hecrl-sweep --keep-checkpoints: each evaluation's checkpoint is kept (to evaluate a curve point
+    again later), and the result is the one the sweep without the flag treats as finished."""
+    spec = dataclasses.replace(job(tmp_path, tiny(tmp_path), shared_data), keep_checkpoints=True)
+    assert JobSpec.from_json(spec.to_json()) == spec
+    run_job(spec)
+    kept = sorted(p.name for p in (tmp_path / "runs/tiny/gciql/seed_0/checkpoints").glob("step_*.pt"))
+    assert kept == ["step_10.pt", "step_20.pt"]
+    plan = sweep(tiny(tmp_path), tmp_path, shared_data, dry_run=True)
+    assert plan.skipped == ["gciql-seed_0"]
 
 
 def crash_before_saving(monkeypatch, step: int):

@@ -1,7 +1,8 @@
 """Offline training of GCIQL, HIQL, EC-IQL, EC-SGIQL or EC-Diffuser on a hecrl-data dataset (``Trainer``;
 the ``hecrl-train`` command is ``hecrl_agents.cli.train``), and building or loading agents.
 
-The run directory (``out``) holds ``config.json``, ``checkpoints/{latest,best}.pt``, ``tensorboard/``
+The run directory (``out``) holds ``config.json``, ``checkpoints/{latest,best}.pt`` (and
+``step_<n>.pt`` of every evaluation with ``keep_checkpoints``), ``tensorboard/``
 and ``eval/step_<n>/`` (metrics.json and videos). Running the same command again resumes from
 ``latest.pt``: networks, optimisers, the step counter and the sampler's random state, so the resumed
 run draws the same batches and makes the same updates as an uninterrupted one.
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -213,6 +215,7 @@ class Trainer:
             "eval",
             "device",
             "eval_every",
+            "keep_checkpoints",
             "videos_at",
             "log_every",
             "compile",
@@ -335,6 +338,10 @@ class Trainer:
             self.best_success = result["success"]
             self.save("best")
         self.save("latest")
+        if self.config.keep_checkpoints:  # a copy: the same bytes as latest.pt at this step
+            kept = self.checkpoint_path(f"step_{self.step}")
+            shutil.copyfile(self.checkpoint_path("latest"), kept.with_suffix(".tmp"))
+            kept.with_suffix(".tmp").replace(kept)
 
     def evaluation_missing(self) -> bool:
         """Whether this step is an evaluation point with no result yet (a run stopped while evaluating)."""

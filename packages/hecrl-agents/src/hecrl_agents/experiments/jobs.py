@@ -48,6 +48,8 @@ class JobSpec:
     """kind=run: the trained method."""
     seed: int | None = None
     """kind=run: the seed."""
+    keep_checkpoints: bool = False
+    """kind=run: keep every evaluation's checkpoint (TrainConfig.keep_checkpoints)."""
     cwd: str | None = None
     """Folder the relative paths above are relative to (the sweep's); the job starts there."""
 
@@ -96,6 +98,8 @@ def run_job(spec: JobSpec) -> dict:
         experiment, [spec.seed], spec.runs_dir, spec.datasets_dir, spec.device, methods=[spec.method]
     )
     run = next(r for r in runs if r.method == spec.method)
+    if spec.keep_checkpoints:  # how the run is kept, not what it computes (left out of its fingerprint)
+        run = dataclasses.replace(run, config=dataclasses.replace(run.config, keep_checkpoints=True))
     written = train_and_evaluate(experiment, run, spec)
     return {"job": spec.name, "results": [str(p) for p in written], "seconds": time.perf_counter() - started}
 

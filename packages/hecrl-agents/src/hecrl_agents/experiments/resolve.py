@@ -47,7 +47,8 @@ VARIANTS = ("ours", "max-value", "random-sample", "ec-iql")  # hecrl_agents.eval
 FIGURE_NAME = re.compile(r"[a-z0-9][a-z0-9-]*")  # a method's learning-curve figures: curve[-NAME].png
 # TrainConfig keys that do not change what a run computes (left out of its fingerprint); the matmul
 # precision, like compiling, is the machine's choice (hecrl_agents.precision) and changes only rounding
-MACHINE_KEYS = ("dataset", "out", "device", "compile", "log_every", "videos_at")  # videos_at: no metric
+# (videos_at and keep_checkpoints change no metric)
+MACHINE_KEYS = ("dataset", "out", "device", "compile", "log_every", "videos_at", "keep_checkpoints")
 PRECISION_KEYS = ("iql", "ecd")  # sections whose ``precision`` is left out too
 # The subgoal budgets (num_subgoals) follow the episode limit when left None, since 2026-12-16; they
 # were 32. Only HIQL reads iql.num_subgoals and only EC-SGIQL sgiql.num_subgoals, so for every other

@@ -55,6 +55,9 @@ class SweepConfig:
     """Per-run metrics JSON and curve CSV: results/<experiment>/<method>/seed_<s>.{json,csv}."""
     device: str = "cpu"
     """cpu or cuda, for every job."""
+    keep_checkpoints: bool = False
+    """Keep every evaluation's checkpoint (RUN/checkpoints/step_<N>.pt) beside latest.pt, to evaluate any
+    point of a curve again later (experiments/diagnostics/reevaluate.py); changes no result."""
     rerun: bool = False
     """Redo runs whose results already exist, and partial results whose checkpoints are gone (those are
     otherwise kept: a fresh clone has results/ but not runs/); an existing run directory still resumes."""
@@ -231,6 +234,7 @@ def run_sweep(config: SweepConfig) -> SweepOutcome:
         datasets_dir=datasets_dir,
         results_dir=config.results_dir,
         device=config.device,
+        keep_checkpoints=config.keep_checkpoints,
         cwd=os.getcwd(),
     )
     recipes = list(dict.fromkeys(r.recipe for r in pending))
