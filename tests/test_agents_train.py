@@ -182,48 +182,76 @@ def test_a_run_stopped_while_evaluating_evaluates_first_when_resumed(dataset, tm
     assert [h["step"] for h in resumed.history] == [3]
 
 
-def test_keep_checkpoints_keeps_every_evaluation_and_the_reevaluation_script_reads_them(
-    dataset, tmp_path, capsys
-):
-    """keep_checkpoints: step_<N>.pt of each evaluation, loadable as the agent at that step (it may be
-    switched on when a run resumes); experiments/diagnostics/reevaluate.py evaluates them on more tasks,
-    the curve's own tasks first, and resumes from its CSV."""
-    import csv
+def load_reevaluate():
     import importlib.util
     from pathlib import Path
-
-    run = tmp_path / "k"
-    train(dataset, run, 2, extra=["eval_every=2"])
-    assert not list((run / "checkpoints").glob("step_*.pt"))
-    trainer = train(dataset, run, 4, extra=["eval_every=2", "keep_checkpoints=true"])
-    assert sorted(p.name for p in (run / "checkpoints").glob("step_*.pt")) == ["step_4.pt"]
-    train(dataset, run, 6, extra=["eval_every=2", "keep_checkpoints=true"])
-    agent, saved = load_agent(run / "checkpoints" / "step_4.pt")
-    assert saved["step"] == 4 and [h["step"] for h in saved["history"]] == [2, 4]
-    obs = dataset.episode(0)["observations/observation"][:3]
-    np.testing.assert_array_equal(agent.act(obs, obs[::-1]), trainer.agent.act(obs, obs[::-1]))
 
     path = Path(__file__).parents[1] / "experiments" / "diagnostics" / "reevaluate.py"
     spec = importlib.util.spec_from_file_location("reevaluate", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def test_keep_checkpoints_keeps_every_evaluation_and_the_reevaluation_script_reads_them(
+    dataset, tmp_path, capsys
+):
+    """keep_checkpoints: update_<N>.pt of each evaluation, loadable as the agent at that step; switched
+    on when a run resumes, the step it resumes at is kept too (latest.pt is that step's state).
+    experiments/diagnostics/reevaluate.py evaluates them on more tasks and resumes from its CSV."""
+    import csv
+
+    run = tmp_path / "k"
+    train(dataset, run, 2, extra=["eval_every=2"])
+    assert not list((run / "checkpoints").glob("update_*.pt"))
+    trainer = train(dataset, run, 4, extra=["eval_every=2", "keep_checkpoints=true"])
+    kept = sorted(p.name for p in (run / "checkpoints").glob("update_*.pt"))
+    assert kept == ["update_2.pt", "update_4.pt"]
+    assert not list((run / "checkpoints").glob("*.tmp"))
+    train(dataset, run, 6, extra=["eval_every=2", "keep_checkpoints=true"])
+    agent, saved = load_agent(run / "checkpoints" / "update_4.pt")
+    assert saved["step"] == 4 and [h["step"] for h in saved["history"]] == [2, 4]
+    obs = dataset.episode(0)["observations/observation"][:3]
+    np.testing.assert_array_equal(agent.act(obs, obs[::-1]), trainer.agent.act(obs, obs[::-1]))
+
+    module = load_reevaluate()
     out, png = tmp_path / "re.csv", tmp_path / "re.png"
     module.main([str(run), "--episodes", "2", "--out", str(out), "--steps", "4", "--plot", str(png)])
-    module.main([str(run), "--episodes", "2", "--out", str(out)])  # step 4 is in the CSV: only step 6
+    module.main([str(run), "--episodes", "2", "--out", str(out)])  # step 4 is in the CSV: only 2 and 6
     rows = list(csv.DictReader(out.open()))
-    assert [int(r["step"]) for r in rows] == [4, 6] and png.stat().st_size > 1000
-    history = {
-        h["step"]: h["success"]
-        for h in torch.load(run / "checkpoints" / "latest.pt", weights_only=False)["history"]
-    }
-    for row in rows:  # the run evaluates 1 task (TINY), the same first task here
-        assert float(row["success_own"]) == history[int(row["step"])] == float(row["success_curve"])
-        assert int(row["episodes"]) == 2 and row["success_rest"] != ""
+    assert [int(r["step"]) for r in rows] == [4, 2, 6] and png.stat().st_size > 1000
+    for row in rows:  # the run's own evaluation: episode 0 (TINY), the first of the two here
+        own = json.loads((run / "eval" / f"step_{row['step']}" / "metrics.json").read_text())["episodes"]
+        assert float(row["success_own"]) == own[0]["success"] == float(row["success_curve"])
     assert "1 already in" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="this is .* on 3: write to another --out"):
+        module.main([str(run), "--episodes", "3", "--out", str(out)])
     with pytest.raises(SystemExit, match=r"no kept checkpoint at step\(s\) \[3\]"):
         module.main([str(run), "--out", str(out), "--steps", "3"])
-    with pytest.raises(SystemExit, match="keep_checkpoints = true"):
+    with pytest.raises(SystemExit, match="expected comma-separated update counts"):
+        module.main([str(run), "--out", str(out), "--steps", "20,000x"])
+    with pytest.raises(SystemExit, match="not a run directory"):
         module.main([str(tmp_path / "nothing"), "--out", str(out)])
+    (tmp_path / "bare" / "checkpoints").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="keep_checkpoints = true"):
+        module.main([str(tmp_path / "bare"), "--out", str(out)])
+
+
+def test_the_reevaluation_splits_the_curve_tasks_from_the_rest(tmp_path, monkeypatch):
+    """success_own: the first eval.episodes episodes (the curve's tasks), success_rest the others; blank
+    when fewer tasks than the curve's are evaluated."""
+    module = load_reevaluate()
+    saved = {"config": {"eval": {"episodes": 2}}, "step": 10, "history": [{"step": 10, "success": 0.5}]}
+    in_episode_order = [1.0, 0.0, 0.0, 0.0, 1.0]
+    means = {"success": 0.4, "success_fraction": 0.4, "interaction_rate": 0.1, "solved_at_reset": 0.0}
+
+    def fake(path, episodes, device):
+        return {**means, "eval_seconds": 1.0}, in_episode_order[:episodes], saved
+
+    monkeypatch.setattr(module, "successes", fake)
+    row = module.evaluate_checkpoint(tmp_path, "run", 5, "cpu")
+    assert (row["success_own"], row["success_rest"], row["success_curve"]) == (0.5, pytest.approx(1 / 3), 0.5)
+    assert module.evaluate_checkpoint(tmp_path, "run", 1, "cpu")["success_own"] == ""
 
 
 def test_checkpoint_loads_with_identical_actions(dataset, tmp_path):

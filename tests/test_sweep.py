@@ -163,8 +163,8 @@ def test_keep_checkpoints_keeps_every_evaluation_and_changes_no_result(tmp_path,
     spec = dataclasses.replace(job(tmp_path, tiny(tmp_path), shared_data), keep_checkpoints=True)
     assert JobSpec.from_json(spec.to_json()) == spec
     run_job(spec)
-    kept = sorted(p.name for p in (tmp_path / "runs/tiny/gciql/seed_0/checkpoints").glob("step_*.pt"))
-    assert kept == ["step_10.pt", "step_20.pt"]
+    kept = sorted(p.name for p in (tmp_path / "runs/tiny/gciql/seed_0/checkpoints").glob("update_*.pt"))
+    assert kept == ["update_10.pt", "update_20.pt"]
     plan = sweep(tiny(tmp_path), tmp_path, shared_data, dry_run=True)
     assert plan.skipped == ["gciql-seed_0"]
 

@@ -3,11 +3,11 @@
 A sweep's learning curve reads 20 tasks per point, so one task is 5 points and a seed's success can move by
 tens of points between evaluations with little change in the policy. A run trained with
 ``hecrl-sweep ... --keep-checkpoints`` (``keep_checkpoints = true`` for hecrl-train) keeps
-``checkpoints/step_<N>.pt`` of every evaluation; this evaluates each of them on ``--episodes`` tasks (episode
-k resets with the run's eval.seed + k, so the curve's own tasks come first and every step sees the same
-tasks) and writes one CSV row per step: the success on all of them, on the curve's own tasks (the
-first ``eval.episodes``) and on the rest, beside the curve's reading from the run's history. A row is
-appended as each step finishes, so a stopped run of this script resumes where it was.
+``checkpoints/update_<N>.pt`` of every evaluation; this evaluates each of them on ``--episodes`` tasks
+(episode k resets with the run's eval.seed + k, so the curve's own tasks come first and every step sees
+the same tasks) and writes one CSV row per step: the success on all of them, on the curve's own tasks
+(the first ``eval.episodes``) and on the rest, beside the curve's reading from the run's history. A row
+is appended as each step finishes, so a stopped run of this script resumes where it was.
 
     uv run python experiments/diagnostics/reevaluate.py runs/cpu/ppp-cube-1-state/hiql/seed_0 \
         --episodes 100 --out results/diagnostics/hiql-ppp-cube-1-seed_0-eval100.csv \
@@ -22,7 +22,6 @@ import csv
 import dataclasses
 import json
 import re
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ from pathlib import Path
 import torch
 
 COLUMNS = [
+    "run",
     "step",
     "episodes",
     "success",
@@ -41,49 +41,78 @@ COLUMNS = [
     "solved_at_reset",
     "eval_seconds",
 ]
-STEP_FILE = re.compile(r"step_(\d+)\.pt")
+KEPT_FILE = re.compile(r"update_(\d+)\.pt")
 
 
 def kept_checkpoints(run_dir: Path) -> dict[int, Path]:
-    """{step: checkpoint} of the run's kept evaluations (checkpoints/step_<N>.pt)."""
+    """{step: checkpoint} of the run's kept evaluations (checkpoints/update_<N>.pt)."""
     folder = run_dir / "checkpoints"
-    found = {int(m.group(1)): p for p in folder.glob("step_*.pt") if (m := STEP_FILE.fullmatch(p.name))}
+    if not folder.is_dir():
+        raise SystemExit(f"{run_dir} is not a run directory: it has no checkpoints/ folder")
+    found = {int(m.group(1)): p for p in folder.glob("update_*.pt") if (m := KEPT_FILE.fullmatch(p.name))}
     if not found:
         raise SystemExit(
-            f"{folder} has no step_<N>.pt checkpoints: train the run with keep_checkpoints = true "
-            "(hecrl-sweep --keep-checkpoints) to keep one per evaluation"
+            f"{folder} has no update_<N>.pt checkpoints (only latest.pt and best.pt are kept unless the run "
+            "was trained with keep_checkpoints = true, hecrl-sweep --keep-checkpoints)"
         )
     return dict(sorted(found.items()))
 
 
-def done_steps(path: Path) -> set[int]:
-    if not path.is_file():
+def parse_steps(text: str) -> set[int]:
+    try:
+        return {int(part) for part in text.split(",")}
+    except ValueError:
+        raise SystemExit(
+            f"--steps {text!r}: expected comma-separated update counts, e.g. 20000,40000"
+        ) from None
+
+
+def done_steps(path: Path, run: str, episodes: int) -> set[int]:
+    """Steps already in the CSV; refuses a CSV of another run or another episode count (one file, one
+    protocol)."""
+    if not path.is_file() or path.stat().st_size == 0:
         return set()
     with path.open() as file:
-        return {int(row["step"]) for row in csv.DictReader(file)}
+        rows = list(csv.DictReader(file))
+    for row in rows:
+        if row.get("run") != run or int(row["episodes"]) != episodes:
+            raise SystemExit(
+                f"{path} holds rows of {row.get('run')} on {row['episodes']} tasks; this is {run} on "
+                f"{episodes}: write to another --out"
+            )
+    return {int(row["step"]) for row in rows}
 
 
-def evaluate_checkpoint(path: Path, episodes: int, device: str) -> dict:
-    """One CSV row: the checkpoint evaluated on ``episodes`` tasks of its own protocol (no videos)."""
+def successes(path: Path, episodes: int, device: str) -> tuple[dict, list[float], dict]:
+    """(mean metrics, every episode's success in episode order, the checkpoint dict) of the checkpoint
+    evaluated on ``episodes`` tasks of its own protocol, without videos."""
     from hecrl_agents.config import config_from_dict
     from hecrl_agents.evaluate import evaluate
     from hecrl_agents.train import load_agent
 
     agent, saved = load_agent(path, device)
-    own = config_from_dict(saved["config"]).eval
-    config = dataclasses.replace(own, episodes=episodes, videos=0)
+    config = dataclasses.replace(config_from_dict(saved["config"]).eval, episodes=episodes, videos=0)
+    env_id = config.env_id or saved["env_id"]
     with torch.no_grad(), tempfile.TemporaryDirectory() as folder:
-        metrics = evaluate(agent, config.env_id or saved["env_id"], saved["env_kwargs"], config, Path(folder))
-        episodes_run = json.loads((Path(folder) / "metrics.json").read_text())["episodes"]
-    per_episode = [e["success"] for e in episodes_run]
-    first = min(own.episodes, episodes)
-    rest = per_episode[first:]
+        metrics = evaluate(
+            agent, env_id, saved["env_kwargs"], config, Path(folder), encoder=saved.get("encoder")
+        )
+        per_episode = json.loads((Path(folder) / "metrics.json").read_text())["episodes"]
+    return metrics, [e["success"] for e in sorted(per_episode, key=lambda e: e["episode"])], saved
+
+
+def evaluate_checkpoint(path: Path, run: str, episodes: int, device: str) -> dict:
+    """One CSV row. success_own is blank when fewer tasks than the curve's own are evaluated."""
+    metrics, per_episode, saved = successes(path, episodes, device)
+    own = saved["config"]["eval"]["episodes"]
+    rest = per_episode[own:]
     curve = next((h["success"] for h in saved["history"] if h.get("step") == saved["step"]), None)
     return {
+        "run": run,
         "step": saved["step"],
         "episodes": episodes,
         "success": metrics["success"],
-        "success_own": sum(per_episode[:first]) / first,
+        "success_own": sum(per_episode[:own]) / own if episodes >= own else "",
         "success_rest": sum(rest) / len(rest) if rest else "",
         "success_curve": "" if curve is None else curve,
         "success_fraction": metrics["success_fraction"],
@@ -101,10 +130,9 @@ def plot(csv_path: Path, png: Path, title: str) -> None:
 
     with csv_path.open() as file:
         rows = sorted(csv.DictReader(file), key=lambda r: int(r["step"]))
-    steps = [int(r["step"]) for r in rows]
     figure, axis = plt.subplots(figsize=(6, 3.5))
-    episodes = rows[-1]["episodes"]
-    axis.plot(steps, [100 * float(r["success"]) for r in rows], "o-", label=f"{episodes} tasks")
+    steps = [int(r["step"]) for r in rows]
+    axis.plot(steps, [100 * float(r["success"]) for r in rows], "o-", label=f"{rows[0]['episodes']} tasks")
     read = [r for r in rows if r["success_curve"] != ""]
     if read:
         curve = [100 * float(r["success_curve"]) for r in read]
@@ -121,7 +149,7 @@ def plot(csv_path: Path, png: Path, title: str) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir", type=Path, help="a run directory (RUN/checkpoints/step_<N>.pt inside)")
+    parser.add_argument("run_dir", type=Path, help="a run directory (RUN/checkpoints/update_<N>.pt inside)")
     parser.add_argument("--episodes", type=int, default=100, help="tasks per checkpoint (default 100)")
     parser.add_argument("--out", type=Path, required=True, help="the CSV (appended to; a rerun resumes)")
     parser.add_argument("--steps", help="comma-separated steps to evaluate (default: every kept one)")
@@ -132,34 +160,35 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--episodes {args.episodes}: evaluate at least one task")
     checkpoints = kept_checkpoints(args.run_dir)
     if args.steps:
-        wanted = {int(s) for s in args.steps.split(",")}
+        wanted = parse_steps(args.steps)
         missing = sorted(wanted - set(checkpoints))
         if missing:
             raise SystemExit(f"no kept checkpoint at step(s) {missing}; kept: {sorted(checkpoints)}")
         checkpoints = {s: p for s, p in checkpoints.items() if s in wanted}
-    done = done_steps(args.out)
+    run = str(args.run_dir)
+    done = done_steps(args.out, run, args.episodes)
     todo = {s: p for s, p in checkpoints.items() if s not in done}
-    print(f"{args.run_dir}: {len(checkpoints)} kept, {len(checkpoints) - len(todo)} already in {args.out}")
+    print(f"{run}: {len(checkpoints)} kept, {len(checkpoints) - len(todo)} already in {args.out}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for index, (step, path) in enumerate(todo.items(), 1):
         started = time.perf_counter()
-        row = evaluate_checkpoint(path, args.episodes, args.device)
-        new = not args.out.is_file()
+        row = evaluate_checkpoint(path, run, args.episodes, args.device)
+        header = not args.out.is_file() or args.out.stat().st_size == 0
         with args.out.open("a", newline="") as file:
             writer = csv.DictWriter(file, COLUMNS)
-            if new:
+            if header:
                 writer.writeheader()
             writer.writerow(row)
+        own = "" if row["success_own"] == "" else f"; its own tasks {100 * row['success_own']:.0f}%"
         curve = "" if row["success_curve"] == "" else f", the curve read {100 * row['success_curve']:.0f}%"
         print(
-            f"[{index}/{len(todo)}] step {step:,}: {100 * row['success']:.0f}% of {args.episodes} tasks "
-            f"(own {100 * row['success_own']:.0f}%{curve}) in {time.perf_counter() - started:.0f} s",
+            f"[{index}/{len(todo)}] step {step:,}: {100 * row['success']:.0f}% of {args.episodes} tasks"
+            f"{own}{curve} ({time.perf_counter() - started:.0f} s)",
             flush=True,
         )
     if args.plot and args.out.is_file():
         plot(args.out, args.plot, f"{args.run_dir.parent.name} {args.run_dir.name}: re-evaluated")
         print(f"wrote {args.plot}")
-    sys.stdout.flush()
 
 
 if __name__ == "__main__":

@@ -99,7 +99,7 @@ class TrainConfig:
     eval_every: int = 50_000
     """Evaluate (and save latest/best checkpoints) every this many updates, and at the end."""
     keep_checkpoints: bool = False
-    """Also keep ``checkpoints/step_<N>.pt``, the checkpoint of every evaluation, so any point of the
+    """Also keep ``checkpoints/update_<N>.pt``, the checkpoint of every evaluation, so any point of the
     learning curve can be evaluated again (on more tasks: hecrl-eval --checkpoint, or
     experiments/diagnostics/reevaluate.py for them all). Tens of MB each for the PPP presets."""
     videos_at: Literal["every", "last"] = "every"

@@ -2,7 +2,7 @@
 the ``hecrl-train`` command is ``hecrl_agents.cli.train``), and building or loading agents.
 
 The run directory (``out``) holds ``config.json``, ``checkpoints/{latest,best}.pt`` (and
-``step_<n>.pt`` of every evaluation with ``keep_checkpoints``), ``tensorboard/``
+``update_<n>.pt`` of every evaluation with ``keep_checkpoints``), ``tensorboard/``
 and ``eval/step_<n>/`` (metrics.json and videos). Running the same command again resumes from
 ``latest.pt``: networks, optimisers, the step counter and the sampler's random state, so the resumed
 run draws the same batches and makes the same updates as an uninterrupted one.
@@ -290,6 +290,8 @@ class Trainer:
             try:
                 if resumed and self.evaluation_missing():  # stopped during the evaluation at this step
                     self.evaluate_and_checkpoint(writer, bar)
+                elif resumed and self.kept_checkpoint_missing():  # latest.pt is this step's state
+                    self.keep_checkpoint()
                 while self.step < cfg.steps:
                     self._in_update = True
                     metrics = self.agent.update(self.sampler.sample())
@@ -338,10 +340,25 @@ class Trainer:
             self.best_success = result["success"]
             self.save("best")
         self.save("latest")
-        if self.config.keep_checkpoints:  # a copy: the same bytes as latest.pt at this step
-            kept = self.checkpoint_path(f"step_{self.step}")
-            shutil.copyfile(self.checkpoint_path("latest"), kept.with_suffix(".tmp"))
-            kept.with_suffix(".tmp").replace(kept)
+        if self.config.keep_checkpoints:
+            self.keep_checkpoint()
+
+    def keep_checkpoint(self) -> None:
+        """``update_<step>.pt``: a copy of latest.pt, just saved at this step's evaluation."""
+        kept = self.checkpoint_path(f"update_{self.step}")
+        tmp = kept.with_suffix(".tmp")
+        shutil.copyfile(self.checkpoint_path("latest"), tmp)
+        tmp.replace(kept)
+
+    def kept_checkpoint_missing(self) -> bool:
+        """Whether this step was evaluated but its kept copy is not there (a run stopped between the
+        evaluation and the copy, or keep_checkpoints switched on when it resumed)."""
+        evaluated = any(h.get("step") == self.step for h in self.history)
+        return (
+            self.config.keep_checkpoints
+            and evaluated
+            and not self.checkpoint_path(f"update_{self.step}").is_file()
+        )
 
     def evaluation_missing(self) -> bool:
         """Whether this step is an evaluation point with no result yet (a run stopped while evaluating)."""

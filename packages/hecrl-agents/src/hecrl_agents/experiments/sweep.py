@@ -56,7 +56,7 @@ class SweepConfig:
     device: str = "cpu"
     """cpu or cuda, for every job."""
     keep_checkpoints: bool = False
-    """Keep every evaluation's checkpoint (RUN/checkpoints/step_<N>.pt) beside latest.pt, to evaluate any
+    """Keep every evaluation's checkpoint (RUN/checkpoints/update_<N>.pt) beside latest.pt, to evaluate any
     point of a curve again later (experiments/diagnostics/reevaluate.py); changes no result."""
     rerun: bool = False
     """Redo runs whose results already exist, and partial results whose checkpoints are gone (those are
